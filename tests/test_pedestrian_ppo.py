@@ -113,3 +113,17 @@ def test_full_config_checkpoint_fits_15_mb(tmp_path):
     path = checkpoint.save(tmp_path, 1, learner, config=cfg, compact=ppo._compact)
     assert path.stat().st_size < 15e6
     assert ppo.config_from_dict(checkpoint.read_config(path)[0]) == cfg
+
+
+def test_disc_regularisation_terms():
+    import jax.numpy as jnp
+
+    disc = amp.make_discriminator((8, 4))
+    params = disc.init(jax.random.PRNGKey(0), jnp.zeros((1, 3)))
+    x = jax.random.normal(jax.random.PRNGKey(1), (16, 3))
+    kernels = [params["params"][f"Dense_{i}"]["kernel"] for i in range(3)]
+    base, _ = amp.disc_loss(disc, params, x, -x, logit_reg=0.0, weight_decay=0.0)
+    wd, _ = amp.disc_loss(disc, params, x, -x, logit_reg=0.0, weight_decay=0.5)
+    lr, _ = amp.disc_loss(disc, params, x, -x, logit_reg=0.5, weight_decay=0.0)
+    np.testing.assert_allclose(float(wd - base), 0.5 * sum(float(jnp.sum(k**2)) for k in kernels), rtol=1e-4)
+    np.testing.assert_allclose(float(lr - base), 0.5 * float(jnp.sum(kernels[-1] ** 2)), rtol=1e-4)

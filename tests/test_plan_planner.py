@@ -118,3 +118,15 @@ def test_cli_writes_plan_and_plot(tmp_path, capsys):
     rc = main(["plan", "A car turns left", "--map", "procedural:straight", "--out", str(tmp_path / "x.json")])
     err = capsys.readouterr().err
     assert rc == 2 and "left-turn" in err and len(err.strip().splitlines()) == 1
+
+
+def test_crowded_scene_redraws_start_poses():
+    # At seed 10 the first draw leaves the overtaking car no free start behind the slow truck.
+    from chatdyn.plan.planner import PlanConfig
+
+    text = "a taxi picks up a pedestrian while a car overtakes a slow truck"
+    with pytest.raises(PlanError, match=r"car_0 .*overlaps another actor \(1 draw of the start poses tried\)"):
+        plan_scene(text, "procedural:intersection", seed=10, config=PlanConfig(duration=20.0, placement_retries=0))
+    plan = plan_scene(text, "procedural:intersection", seed=10, duration=20.0)
+    assert {a.id for a in plan.actors} == {"taxi_0", "ped_0", "car_0", "truck_0"}
+    assert plan.notes[0].startswith("start poses drawn 2 times") and "car_0" in plan.notes[0]

@@ -1,6 +1,8 @@
 """Scene generation end to end: plan -> batched execution -> scene folder; CLI, demo, compile reuse."""
 
 
+from pathlib import Path
+
 import numpy as np
 import orjson
 import pytest
@@ -48,14 +50,21 @@ def test_results_in_order_with_error_entry(run):
         assert r.scene.extra["timebase"]["vehicle_hz"] == 10.0
 
 
-def test_unexecuted_pedestrians_are_never_silent(run):
-    if run.pedestrians_executed:
-        pytest.skip("a pedestrian policy is shipped: pedestrians were executed")
+def test_pedestrians_executed_or_never_silent(run):
     scene = run.results[0].scene
     ped = next(a for a in scene.actors if a.kind == "pedestrian")
-    assert ped.frames is None and ped.extra["executor"]["executed"] is False
-    assert any("NOT physically simulated" in n and ped.id in n for n in scene.notes)
-    assert run.pedestrian_reason
+    if run.pedestrians_executed:  # a policy is shipped: 30 Hz pelvis frames and 15 bodies per frame
+        assert ped.frames is not None and ped.extra["executor"]["kind"] == "pedestrian"
+        n = len(ped.frames["t"])
+        assert n == int(round((ped.trajectory.t[-1] - ped.trajectory.t[0]) * 30)) + 1
+        assert np.allclose(np.diff(ped.frames["t"]), 1 / 30, atol=1e-3)
+        assert np.asarray(ped.extra["body_pos"]).shape == (n, 15, 3)
+        assert np.isfinite(np.asarray(ped.extra["body_pos"])).all()
+        assert not any("NOT physically simulated" in n_ for n_ in scene.notes)
+    else:
+        assert ped.frames is None and ped.extra["executor"]["executed"] is False
+        assert any("NOT physically simulated" in n_ and ped.id in n_ for n_ in scene.notes)
+        assert run.pedestrian_reason
 
 
 def test_labels_carried_and_flagged(run):
@@ -70,6 +79,19 @@ def test_labels_carried_and_flagged(run):
     assert scene.extra["pedestrian_groups"] == [[p.id for p in peds]]
     rows = sorted(p.extra["batch"]["row"] for p in peds)
     assert rows == list(range(rows[0], rows[0] + len(peds)))
+
+
+def test_export_workers_write_the_same_files(run, tmp_path):
+    # the process pool (spawned workers) writes byte-identical files, in the same folders, errors kept in place
+    serial = write_results(run, tmp_path / "one", video=False, viewer=True, workers=1)
+    pooled = write_results(run, tmp_path / "two", video=False, viewer=True, workers=2)
+    assert [("error" in w, Path(w["dir"]).name) for w in serial] == [("error" in w, Path(w["dir"]).name) for w in pooled]
+    for w1, w2 in zip(serial, pooled):
+        if "error" in w1:
+            continue
+        assert sorted(w1["paths"]) == sorted(w2["paths"])
+        for f in sorted(Path(w1["dir"]).iterdir()):
+            assert f.read_bytes() == (Path(w2["dir"]) / f.name).read_bytes(), f.name
 
 
 def test_scene_folder(run, tmp_path):

@@ -38,9 +38,18 @@ def style_reward(disc, params, x: jnp.ndarray) -> jnp.ndarray:
     return jnp.maximum(0.0, 1.0 - 0.25 * (d - 1.0) ** 2)
 
 
+# Regularisation as in the AMP reference implementation (logit 0.05, weight decay 1e-4): with the
+# earlier 0.01 / none, a 23-minute GPU run ended with D(policy) ~ -0.96, i.e. a style reward of ~0.05
+# that had saturated and no longer told the policy which way the reference motion lies.
+LOGIT_REG = 0.05
+WEIGHT_DECAY = 1e-4
+
+
 def disc_loss(disc, params, expert: jnp.ndarray, policy: jnp.ndarray, grad_penalty: float = 5.0,
-              logit_reg: float = 0.01, policy_weight: jnp.ndarray | None = None) -> tuple[jnp.ndarray, dict]:
-    """LSGAN loss + gradient penalty on expert windows; `policy_weight` (0/1) drops masked samples."""
+              logit_reg: float = LOGIT_REG, policy_weight: jnp.ndarray | None = None,
+              weight_decay: float = WEIGHT_DECAY) -> tuple[jnp.ndarray, dict]:
+    """LSGAN loss + gradient penalty on expert windows + logit and weight regularisation;
+    `policy_weight` (0/1) drops masked samples."""
     d_exp = disc.apply(params, expert)[..., 0]
     d_pol = disc.apply(params, policy)[..., 0]
     w = jnp.ones_like(d_pol) if policy_weight is None else policy_weight
@@ -49,7 +58,9 @@ def disc_loss(disc, params, expert: jnp.ndarray, policy: jnp.ndarray, grad_penal
     grad = jax.vmap(jax.grad(lambda x: disc.apply(params, x[None])[0, 0]))(expert)
     gp = jnp.mean(jnp.sum(grad**2, axis=-1))
     # keep the last layer small so the least-squares targets do not saturate the reward
-    last = [v for k, v in jax.tree_util.tree_leaves_with_path(params) if "kernel" in jax.tree_util.keystr(k)][-1]
-    loss = ls + 0.5 * grad_penalty * gp + logit_reg * jnp.sum(last**2)
+    kernels = [v for k, v in jax.tree_util.tree_leaves_with_path(params) if "kernel" in jax.tree_util.keystr(k)]
+    last = kernels[-1]
+    wd = sum(jnp.sum(k**2) for k in kernels)
+    loss = ls + 0.5 * grad_penalty * gp + logit_reg * jnp.sum(last**2) + weight_decay * wd
     return loss, {"disc_loss": ls, "disc_gp": gp, "d_expert": jnp.mean(d_exp),
                   "d_policy": jnp.sum(w * d_pol) / jnp.maximum(jnp.sum(w), 1.0)}

@@ -40,6 +40,11 @@ class PlanConfig:
     lateral_accel: float = 2.5  # m/s^2: vehicles slow for curves
     candidates: int = 14  # start poses resolved per actor
     resolve_collisions: bool = True
+    placement_retries: int = 3  # re-draw the start poses of the whole scene when an actor finds no free start
+
+
+class PlacementError(PlanError):
+    """Every start an actor could take overlaps an actor placed before it: another draw may succeed."""
 
 
 @dataclass
@@ -231,8 +236,9 @@ def _place_moving(scene: Scene, agent: dict, answer: dict, fp, dep, dep_plan, v0
         if best is None or score < best[0]:
             best = (score, traj, res, cur)
     if best is None:
-        reason = errors[0] if errors else f"actor {aid} ({what}): every start on {g.source} overlaps another actor"
-        raise PlanError(reason)
+        if errors:
+            raise PlanError(errors[0])
+        raise PlacementError(f"actor {aid} ({what}): every start on {g.source} overlaps another actor")
     _, traj, res, cur = best
     records = [{"type": "start", "x": round(float(cur.xy[0]), 3), "y": round(float(cur.xy[1]), 3),
                 "heading": round(float(cur.heading), 4), "lane": cur.lane}] + res.records
@@ -665,9 +671,31 @@ def _resolve_collisions(scene: Scene, plans: list[ActorPlan], schedule: list[lis
 
 async def plan_one(llm, instruction: str, graph: LaneGraph, spec: str, seed: int, cfg: PlanConfig,
                    summary: str | None = None, planner_name: str = "offline") -> ScenePlan:
+    """Plan one instruction. Start poses are drawn at random among the good ones; when an actor finds
+    every start taken by actors placed before it (a crowded compound scene), the scene is drawn again
+    (up to cfg.placement_retries times, deterministic per seed) and the plan's notes say so."""
     t0 = time.perf_counter()
     summary = summary or map_summary(graph)
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), _stable_hash(instruction)]))
+    failures: list[str] = []
+    for attempt in range(cfg.placement_retries + 1):
+        try:
+            plan = await _plan_attempt(llm, instruction, graph, spec, seed, cfg, summary, planner_name, attempt)
+        except PlacementError as e:
+            failures.append(str(e))
+            continue
+        if failures:
+            plan.notes.insert(0, f"start poses drawn {attempt + 1} times: earlier draws failed ({'; '.join(failures)})")
+        plan.extra["planning_seconds"] = round(time.perf_counter() - t0, 4)
+        return plan
+    n = len(failures)
+    raise PlacementError(f"{failures[-1]} ({n} draw{'s' if n > 1 else ''} of the start poses tried)")
+
+
+async def _plan_attempt(llm, instruction: str, graph: LaneGraph, spec: str, seed: int, cfg: PlanConfig,
+                        summary: str, planner_name: str, attempt: int) -> ScenePlan:
+    t0 = time.perf_counter()
+    entropy = [int(seed), _stable_hash(instruction)] + ([attempt] if attempt else [])  # attempt 0: as before
+    rng = np.random.default_rng(np.random.SeedSequence(entropy))
     box: dict[str, Scene] = {}
 
     def begin(oracle_answer):
@@ -736,6 +764,8 @@ async def plan_scenes_async(instructions: list[str], map_spec: str, *, seed: int
     cfg = config or PlanConfig(duration=float(duration))
     if cfg.duration <= 0 or cfg.duration > 120:
         raise ChatDynError(f"duration must be in (0, 120] seconds, got {cfg.duration}")
+    if isinstance(map_spec, LaneGraph):  # a loaded map given in place of its spec
+        graph, map_spec = graph or map_spec, map_spec.source
     graph = graph or load_map(map_spec)
     summary = map_summary(graph)
     client, name = _client(llm)

@@ -332,7 +332,8 @@ def bvh_text(names, parents, body_pos: np.ndarray, body_rot: np.ndarray, frame_t
     lines += ["MOTION", f"Frames: {T}", f"Frame Time: {frame_time:.6f}"]
     cols = [P[:, 0]] + [euler[:, j] for j in order]
     motion = np.concatenate(cols, axis=1)
-    lines += [" ".join(f"{v:.5f}" for v in row) for row in motion]
+    row_fmt = " ".join(["%.5f"] * motion.shape[1])  # one %-format per row: ~5x faster than per value
+    lines += [row_fmt % tuple(row) for row in motion.tolist()]
     return "\n".join(lines) + "\n"
 
 

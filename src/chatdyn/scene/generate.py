@@ -213,41 +213,87 @@ def scene_dirname(index: int, total: int) -> str:
     return f"scene_{index:0{max(3, len(str(max(total - 1, 0))))}d}"
 
 
-def write_results(run: GenerateRun, out_dir: str | Path, *, video: bool = True, viewer: bool = True,
-                  batch: bool | None = None, video_fps: float = 10.0, progress: Progress | None = None) -> list[dict]:
-    """Write every result: one instruction into out_dir itself, a batch into out_dir/scene_000, ...
-    (an error result gets error.json there). Also out_dir/summary.json. Returns per result
-    {"index", "dir", "paths" | "error"} in order."""
+_WORKER: dict = {}
+
+
+def _init_writer(map_bytes: bytes, graph, video: bool, viewer: bool, video_fps: float) -> None:
+    _WORKER.update(map_bytes=map_bytes, graph=graph, video=video, viewer=viewer, video_fps=video_fps)
+
+
+def _write_one(scene, d: Path) -> dict:
+    """Every file of one executed scene into d (in this process or an export worker)."""
     from .export import write_scene
 
+    w = _WORKER
+    paths = write_scene(scene, None, d)  # the map bytes are serialised once for the whole batch
+    (d / "map.json").write_bytes(w["map_bytes"])
+    paths["map"] = d / "map.json"
+    if w["video"]:
+        from .video import render_video
+
+        paths["video"] = render_video(scene, w["graph"], d / "scene.mp4", fps=w["video_fps"])
+    if w["viewer"]:
+        from .viewer import write_viewer
+
+        paths["viewer"] = write_viewer(d)
+    return paths
+
+
+def export_workers(n_scenes: int) -> int:
+    """Processes for writing n scenes: one for small batches (a worker costs ~1 s to start), else one
+    per core up to 16 (a scene with pedestrians takes ~0.1-0.4 s to write, mostly BVH text and JSON)."""
+    import os
+
+    if n_scenes < 16:
+        return 1
+    return max(1, min(16, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
+
+
+def write_results(run: GenerateRun, out_dir: str | Path, *, video: bool = True, viewer: bool = True,
+                  batch: bool | None = None, video_fps: float = 10.0, progress: Progress | None = None,
+                  workers: int | None = None) -> list[dict]:
+    """Write every result: one instruction into out_dir itself, a batch into out_dir/scene_000, ...
+    (an error result gets error.json there). Also out_dir/summary.json. Returns per result
+    {"index", "dir", "paths" | "error"} in order. Large batches are written by `workers` processes
+    (default `export_workers(n)`; started with 'spawn', never by forking the JAX process)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     batch = len(run.results) != 1 if batch is None else batch
     progress = progress or (lambda *_: None)
     map_bytes = orjson.dumps(run.graph.to_dict(), option=orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_INDENT_2)
-    written = []
-    progress("export", 0, len(run.results))
+    written: list[dict | None] = [None] * len(run.results)
+    jobs = []
     for k, r in enumerate(run.results):
         d = out / scene_dirname(r.index, len(run.results)) if batch else out
         d.mkdir(parents=True, exist_ok=True)
         if not r.ok:
             save_json({"instruction": r.instruction, "error": r.error, "kind": r.error_kind, "stage": r.stage},
                       d / "error.json")
-            written.append({"index": r.index, "dir": str(d), "error": r.error})
+            written[k] = {"index": r.index, "dir": str(d), "error": r.error}
         else:
-            paths = write_scene(r.scene, None, d)  # the map bytes are serialised once for the whole batch
-            (d / "map.json").write_bytes(map_bytes)
-            paths["map"] = d / "map.json"
-            if video:
-                from .video import render_video
+            jobs.append((k, r, d))
+    n_workers = export_workers(len(jobs)) if workers is None else max(1, int(workers))
+    init = (map_bytes, run.graph if video else None, video, viewer, video_fps)
+    done = len(run.results) - len(jobs)
+    progress("export", done, len(run.results))
+    if n_workers == 1:
+        _init_writer(*init)
+        for k, r, d in jobs:
+            written[k] = {"index": r.index, "dir": str(d), "paths": _write_one(r.scene, d)}
+            done += 1
+            progress("export", done, len(run.results))
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
 
-                paths["video"] = render_video(r.scene, run.graph, d / "scene.mp4", fps=video_fps)
-            if viewer:
-                from .viewer import write_viewer
-
-                paths["viewer"] = write_viewer(d)
-            written.append({"index": r.index, "dir": str(d), "paths": paths})
-        progress("export", k + 1, len(run.results))
+        with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("spawn"), initializer=_init_writer,
+                                 initargs=init) as pool:
+            futs = {pool.submit(_write_one, r.scene, d): (k, r, d) for k, r, d in jobs}
+            for f in as_completed(futs):
+                k, r, d = futs[f]
+                written[k] = {"index": r.index, "dir": str(d), "paths": f.result()}
+                done += 1
+                progress("export", done, len(run.results))
     save_json({"map": run.map, "scenes": [dict(r.summary(), dir=w["dir"]) for r, w in zip(run.results, written)],
                "pedestrians_executed": run.pedestrians_executed, "pedestrian_reason": run.pedestrian_reason,
                "seconds": {k: round(v, 4) for k, v in run.seconds.items()}}, out / "summary.json")
