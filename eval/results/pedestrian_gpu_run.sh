@@ -1,6 +1,7 @@
 # One GPU call (device `run` tool, carry .whl and .pedclips): pedestrian PPO + AMP, full config.
 #   bash eval/results/pedestrian_gpu_run.sh 3.4          # from scratch, 3.4 min of training
 #   RESUME=1 bash eval/results/pedestrian_gpu_run.sh 8   # continue from train/checkpoints/pedestrian
+#   EVAL=1 BENCH=1 ...   # then evaluate the export on the GPU (~1 min) and bench the env (~2 min): budget for them
 # Brings back $OUT/ckpt/ckpt_*.msgpack (~10 MB, copy it to train/checkpoints/pedestrian/), the export
 # $OUT/policy.msgpack (~3 MB) and the learning curve $OUT/pedestrian_train_log.jsonl.
 set -o pipefail
@@ -16,3 +17,11 @@ echo "train rc=$?"
 grep -v '^{' $OUT/train_stdout.log | tail -8
 head -c 600 $OUT/pedestrian_train_log.jsonl; echo; tail -n 1 $OUT/pedestrian_train_log.jsonl
 ls -la $OUT $OUT/ckpt
+if [ "${EVAL:-0}" = 1 ]; then
+  timeout 150 python3 eval/pedestrian_eval.py --weights $OUT/policy.msgpack --paths 64 --low-paths 32 --seconds 10 \
+    --out $OUT/pedestrian > $OUT/eval.log 2>&1; echo "eval rc=$?"; grep '^| ours' $OUT/pedestrian.md
+fi
+if [ "${BENCH:-0}" = 1 ]; then
+  timeout 150 python3 eval/bench_pedestrian.py --batches 8192 16384 --steps 60 --out $OUT > $OUT/bench.log 2>&1
+  echo "bench rc=$?"; tail -6 $OUT/bench.log
+fi
