@@ -110,13 +110,13 @@ def path_distance(points: np.ndarray, path: np.ndarray) -> np.ndarray:
     return np.min(np.linalg.norm(points[:, None] - proj, axis=-1), axis=1)
 
 
-def evaluate(policy, paths: np.ndarray, seed: int) -> tuple[dict, np.ndarray]:
+def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx") -> tuple[dict, np.ndarray]:
     """Metrics of one policy on one path set, and its kinetic feature windows."""
     import jax
 
     from chatdyn.pedestrian import executor
 
-    rec = executor.rollout(policy, list(paths), jax.random.PRNGKey(seed))
+    rec = executor.rollout(policy, list(paths), jax.random.PRNGKey(seed), backend=backend)
     n = paths.shape[1]
     root = rec["xpos"][:, :n, 0, :2]
     ef = np.linalg.norm(root - paths, axis=-1)
@@ -151,7 +151,7 @@ def fmt(x, nd=3) -> str:
 
 
 def markdown(result: dict) -> str:
-    lines = ["# Pedestrian evaluation", "", f"Command: `{result['command']}`  ", f"Device: {result['device']}; "
+    lines = ["# Pedestrian evaluation", "", f"Command: `{result['command']}`  ", f"Device: {result['device']} ({result.get('physics', 'mjx')} physics); "
              f"{result['paths']} held-out paths of {result['seconds']:g} s (seed {result['seed']}), "
              f"{result['low_paths']} low-speed (<= {LOW_SPEED:g} m/s) paths; eval wall {result['wall_s']:.0f} s.", "",
              "| Method | E_f (m) ↓ | E_path (m) ↓ | fall rate ↓ | FID ↓ | Div ↑ | l-FID ↓ | l-Div ↑ |",
@@ -183,6 +183,8 @@ def main(argv=None) -> int:
     ap.add_argument("--low-paths", type=int, default=None, help="low-speed paths (default: --paths)")
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--backend", choices=["mjx", "native"], default="mjx",
+                    help="physics of the rollouts: mjx (what the policy was trained in; default) or native C MuJoCo")
     ap.add_argument("--out", type=Path, default=Path("eval/results/pedestrian"), help="writes OUT.json and OUT.md")
     args = ap.parse_args(argv)
     import jax
@@ -198,7 +200,7 @@ def main(argv=None) -> int:
     ref_low = ref[ref_speed < LOW_SPEED]
     norm_all, norm_low = (ref - ref.mean(0)) / (ref.std(0) + 1e-6), (ref_low - ref.mean(0)) / (ref.std(0) + 1e-6)
     result = {"command": "python " + " ".join([sys.argv[0]] + list(argv if argv is not None else sys.argv[1:])),
-              "device": str(jax.devices()[0]), "paths": args.paths, "low_paths": low_n, "seconds": args.seconds,
+              "device": str(jax.devices()[0]), "physics": args.backend, "paths": args.paths, "low_paths": low_n, "seconds": args.seconds,
               "seed": args.seed, "reference": {"windows": int(len(ref)), "low_windows": int(len(ref_low)),
                                                "Div": diversity(norm_all), "l-Div": diversity(norm_low)},
               "methods": {}}
@@ -208,8 +210,8 @@ def main(argv=None) -> int:
             result["methods"][name] = None
             continue
         policy = executor.load_policy(w)
-        r, feats = evaluate(policy, paths, args.seed)
-        r_low, feats_low = evaluate(policy, low, args.seed + 1)
+        r, feats = evaluate(policy, paths, args.seed, args.backend)
+        r_low, feats_low = evaluate(policy, low, args.seed + 1, args.backend)
         r.update(realism(feats, ref))
         lo = realism(feats_low, ref_low) if len(ref_low) > 1 else {"FID": float("nan"), "Div": float("nan")}
         r.update({"l-FID": lo["FID"], "l-Div": lo["Div"], "low": r_low, "weights": str(w),

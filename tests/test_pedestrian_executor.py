@@ -53,6 +53,15 @@ def tiny_policy(tmp_path_factory):
     return policy, path
 
 
+def test_backend_choice():
+    from chatdyn.pedestrian import executor
+
+    cpu = tuple(jax.devices("cpu"))
+    assert executor.backend_for("auto", cpu) == "native" and executor.backend_for("mjx", cpu) == "mjx"
+    with pytest.raises(ChatDynError, match="pedestrian backend 'warp'"):
+        executor.backend_for("warp", cpu)
+
+
 def test_no_shipped_policy_is_a_clear_error(monkeypatch, tmp_path):
     from chatdyn.pedestrian import executor
 
@@ -80,14 +89,15 @@ def test_resample_30hz():
 
 @pytest.mark.slow
 @pytest.mark.skipif(not HAVE_DATA, reason="shared motion data not present")
-def test_track_pedestrians_batched_rollout(tiny_policy):
+@pytest.mark.parametrize("backend", ["mjx", "native"])
+def test_track_pedestrians_batched_rollout(tiny_policy, backend):
     from chatdyn.pedestrian import executor
     from chatdyn.pedestrian import humanoid as H
 
     policy, _ = tiny_policy
     plan = _plan()
     before = plan.to_dict()
-    out = executor.track_pedestrians([plan], params=policy, key=jax.random.PRNGKey(1))
+    out = executor.track_pedestrians([plan], params=policy, key=jax.random.PRNGKey(1), backend=backend)
     assert plan.to_dict() == before  # inputs untouched
     car = out[0].actor("vehicle_0")
     assert car.frames is None and car.to_dict() == plan.actor("vehicle_0").to_dict()
@@ -112,6 +122,7 @@ def test_track_pedestrians_batched_rollout(tiny_policy):
         np.testing.assert_allclose([f["x"][0], f["y"][0]], [a.trajectory.x[0], a.trajectory.y[0]], atol=1e-3)
         assert body_pos[0, :, 2].min() > -0.01  # standing on, not in, the floor
         assert a.extra["executor"]["kind"] == "pedestrian"
+        assert a.extra["executor"]["physics"] == {"mjx": "mjx", "native": "mujoco"}[backend]
     d = out[0].to_dict()
     assert "body_pos" in d["actors"][0] and "frames" in d["actors"][0] and "trajectory" in d["actors"][0]
 

@@ -10,6 +10,10 @@ iterations and at the end, keeping the newest --keep); a training run spans seve
 With --config full a checkpoint is about 10 MB (Adam moments in bfloat16), so it can come back from
 a GPU call and be committed. Ship a policy only once it meets the targets of eval/pedestrian_eval.py:
 copy the export to src/chatdyn/pedestrian/weights/policy.msgpack.
+
+--devices N trains data parallel on the first N visible devices (default: all): each device steps
+num_envs / N envs; checkpoints look the same for any N, so a run may resume on another device
+count. --distributed (or CHATDYN_DISTRIBUTED=1) joins a multi-host run first (jax.distributed).
 """
 
 from __future__ import annotations
@@ -34,14 +38,24 @@ def main(argv=None) -> int:
     ap.add_argument("--export", type=Path, default=None, help="write the policy weights (msgpack) at the end")
     ap.add_argument("--keep", type=int, default=2, help="checkpoints kept in --ckpt")
     ap.add_argument("--from-scratch", action="store_true", help="refuse to run if --ckpt already holds a checkpoint")
+    ap.add_argument("--devices", type=int, default=None, help="train data parallel on N devices (default: all visible)")
+    ap.add_argument("--distributed", action="store_true", help="join a multi-host run (jax.distributed) first")
     args = ap.parse_args(argv)
     if args.minutes is None and args.iterations is None:
         ap.error("give --minutes or --iterations")
 
     import jax
 
+    from chatdyn import parallel as par
+    from chatdyn.errors import ChatDynError
     from chatdyn.pedestrian import ppo
     from chatdyn.rl import checkpoint
+
+    par.init_distributed(args.distributed or None)
+    try:
+        devices = par.devices(args.devices)
+    except ChatDynError as e:
+        ap.error(f"--devices: {e}")
 
     if args.from_scratch and checkpoint.latest_step(args.ckpt) is not None:
         ap.error(f"--from-scratch: {args.ckpt} already holds checkpoint {checkpoint.latest_step(args.ckpt)}")
@@ -51,7 +65,10 @@ def main(argv=None) -> int:
     if args.no_amp:
         cfg = dataclasses.replace(cfg, use_amp=False)
     t0 = time.time()
-    trainer = ppo.make_train(cfg)
+    try:
+        trainer = ppo.make_train(cfg, devices=devices)
+    except par.DeviceCountError as e:
+        ap.error(f"--devices {len(devices)}: {e}")
     if args.log:
         args.log.parent.mkdir(parents=True, exist_ok=True)
     logf = open(args.log, "a") if args.log else None
@@ -65,16 +82,17 @@ def main(argv=None) -> int:
 
     resumed = checkpoint.latest_step(args.ckpt)
     print(f"config {args.config}: {cfg.num_envs} envs x {cfg.rollout_len} steps, policy {cfg.policy_hidden}, "
-          f"value {cfg.value_hidden}, disc {cfg.disc_hidden}; "
+          f"value {cfg.value_hidden}, disc {cfg.disc_hidden}; {len(devices)} device(s); "
           + (f"resuming from iteration {resumed}" if resumed is not None else "from scratch"), flush=True)
     learner, history = trainer.train(jax.random.PRNGKey(cfg.seed), ckpt_dir=str(args.ckpt), minutes=args.minutes,
                                      iterations=args.iterations, log=log, keep=args.keep)
     print(f"done: iteration {int(learner.iteration)} after {time.time() - t0:.0f} s on {jax.devices()[0]}", flush=True)
-    if args.export:
+    if args.export and jax.process_index() == 0:
         checkpoint.save_params(args.export, {"policy": learner.policy, "obs_stats": {"count": learner.obs_stats.count, "mean": learner.obs_stats.mean,
                                                           "m2": learner.obs_stats.m2}},
                                meta={"command": " ".join(sys.argv), "iteration": int(learner.iteration),
-                                     "config": dataclasses.asdict(cfg), "device": str(jax.devices()[0])})
+                                     "config": dataclasses.asdict(cfg), "device": str(jax.devices()[0]),
+                                     "devices": len(devices)})
     return 0
 
 

@@ -9,6 +9,11 @@ last checkpoint left it. --ship writes the policy as msgpack with a JSON sidecar
 training log, machine). --variants trains several variants side by side in one vmapped program
 (the same iterations, updates and seed for each: a like-for-like ablation) and --ship-dir writes
 DIR/<variant>.msgpack (+ .json) for each.
+
+--devices N trains data parallel on the first N visible devices (default: all): each device steps
+num_envs / N envs and keeps buffer_size / N replay rows; num_envs, batch_size and buffer_size must
+be multiples of N. --distributed (or CHATDYN_DISTRIBUTED=1) joins a multi-host run first
+(jax.distributed; see chatdyn.parallel).
 """
 
 from __future__ import annotations
@@ -24,6 +29,8 @@ from pathlib import Path
 
 import jax
 
+from chatdyn import parallel as par
+from chatdyn.errors import ChatDynError
 from chatdyn.vehicle import env as E
 from chatdyn.vehicle import td3
 from chatdyn.vehicle.executor import save_policy
@@ -67,7 +74,10 @@ def main(argv=None) -> int:
     ap.add_argument("--log", type=Path, default=None, help="append per-chunk metrics here (JSON lines)")
     ap.add_argument("--variants", default=None, help="comma list: train these variants together (vmapped)")
     ap.add_argument("--ship-dir", type=Path, default=None, help="with --variants: write DIR/<variant>.msgpack")
+    ap.add_argument("--devices", type=int, default=None, help="train data parallel on N devices (default: all visible)")
+    ap.add_argument("--distributed", action="store_true", help="join a multi-host run (jax.distributed) first")
     args = ap.parse_args(argv)
+    par.init_distributed(args.distributed or None)
 
     names = [v for v in args.variants.split(",") if v] if args.variants else [args.variant]
     configs = {v: build_config(args.config, v, args.iterations, pad_history=len(names) > 1) for v in names}
@@ -78,10 +88,17 @@ def main(argv=None) -> int:
     def log(line):
         print(f"[{tag}] {line}", flush=True)
 
-    print(f"devices: {jax.devices()}  obs {E.obs_size(cfg.env)}  envs {cfg.num_envs}  variants {names}", flush=True)
+    try:
+        devices = par.devices(args.devices)
+    except ChatDynError as e:
+        raise SystemExit(f"--devices: {e}") from None
+    print(f"devices: {devices}  obs {E.obs_size(cfg.env)}  envs {cfg.num_envs}  variants {names}", flush=True)
     t0 = time.time()
     envs = {v: c.env for v, c in configs.items()} if len(names) > 1 else None
-    train = td3.make_train(cfg, ckpt_dir=args.ckpt, minutes=args.minutes, log=log, envs=envs)
+    try:
+        train = td3.make_train(cfg, ckpt_dir=args.ckpt, minutes=args.minutes, log=log, envs=envs, devices=devices)
+    except par.DeviceCountError as e:
+        raise SystemExit(f"--devices {len(devices)}: {e}") from None
     params, out = train(jax.random.PRNGKey(args.seed))
     wall = time.time() - t0
     params = params if envs else {names[0]: params}
@@ -114,6 +131,7 @@ def main(argv=None) -> int:
             "env_steps": out["iteration"] * cfg.num_envs,
             "wall_s": round(wall, 1),
             "device": str(jax.devices()[0].device_kind),
+            "devices": len(devices),
             "host": platform.node(),
             "train_eval": {k: final[k] for k in ("eval_pos_err", "eval_vel_err") if k in final},
             "history": hist,

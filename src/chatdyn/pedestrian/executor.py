@@ -5,7 +5,8 @@
     plans = track_pedestrians(plans, params=policy)       # explicit parameters (tests, evaluation)
 
 Planned paths are resampled to the 30 Hz control rate and padded to a few fixed shapes (frames to
-a multiple of 64, pedestrians to a power of two >= 4) so compiled rollouts are reused across calls.
+a multiple of 64, pedestrians to a power of two >= 4, then to a multiple of the device count) so
+compiled rollouts are reused across calls; the batch is split over the visible devices.
 Each pedestrian gains `frames` = {"t", "x", "y", "heading", "speed"} of its pelvis at 30 Hz and, in
 `extra`, "bodies" (15 names), "body_pos" (frames x 15 x 3, metres, z up), "body_rot" (frames x 15 x 4,
 wxyz, world), "joints" and "joint_angles" (frames x 28, radians). Vehicles are left untouched.
@@ -16,7 +17,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import lru_cache, partial
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from chatdyn import parallel as par
 from chatdyn.errors import ChatDynError, PlanError
 from chatdyn.pedestrian import features as Fe
 from chatdyn.pedestrian import humanoid as H
@@ -119,13 +121,22 @@ def rollout_env_config(env_config: EnvConfig, n_frames: int) -> EnvConfig:
 
 
 @lru_cache(maxsize=8)
-def _rollout_fn(env_config: EnvConfig, hidden: tuple[int, ...], n_frames: int):
+def _env(env_config: EnvConfig, n_frames: int) -> PedestrianEnv:
     from chatdyn.pedestrian.motion.library import load_default_library
 
-    env = PedestrianEnv(load_default_library(clips=INIT_CLIPS), rollout_env_config(env_config, n_frames))
-    net = make_mlp(hidden, env.action_size, act="relu", out_scale=0.01)
+    return PedestrianEnv(load_default_library(clips=INIT_CLIPS), rollout_env_config(env_config, n_frames))
 
-    @jax.jit
+
+@lru_cache(maxsize=8)
+def _rollout_fn(env_config: EnvConfig, hidden: tuple[int, ...], n_frames: int, devices: tuple = ()):
+    env = _env(env_config, n_frames)
+    net = make_mlp(hidden, env.action_size, act="relu", out_scale=0.01)
+    mesh = par.make_mesh(list(devices) or par.devices(1))
+    rep, rows = par.sharding(mesh, par.P()), par.sharding(mesh, par.P(par.DATA))
+
+    # The batch (paths, keys) arrives split over the devices and XLA partitions the rollout along
+    # it (envs never interact); shard_map around the MJX step crashes XLA's CPU compiler.
+    @partial(jax.jit, in_shardings=(rep, rep, rows, rows), out_shardings=rows)
     def run(params, stats, paths, keys):
         s0 = jax.vmap(env.reset)(keys, paths)
 
@@ -142,7 +153,8 @@ def _rollout_fn(env_config: EnvConfig, hidden: tuple[int, ...], n_frames: int):
         _, rec = jax.lax.scan(one, s0, None, length=n_frames - 1)
         first = record(s0)
         first["fell"] = jnp.zeros_like(first["fell"])
-        return jax.tree_util.tree_map(lambda f, r: jnp.concatenate([f[None], r]).swapaxes(0, 1), first, rec)
+        out = jax.tree_util.tree_map(lambda f, r: jnp.concatenate([f[None], r]).swapaxes(0, 1), first, rec)
+        return jax.lax.with_sharding_constraint(out, rows)
 
     return env, run
 
@@ -156,23 +168,46 @@ def _check_policy(policy: Policy, env: PedestrianEnv) -> None:
                            f"{env.action_size} (trained with another EnvConfig?)")
 
 
-def rollout(policy: Policy, paths: list[np.ndarray], key: jax.Array) -> dict:
+BACKENDS = ("auto", "mjx", "native")
+
+
+def backend_for(backend: str, devices: tuple) -> str:
+    """'auto': C MuJoCo (pedestrian/native.py) when the rollout would run on CPUs — MJX's XLA compile
+    costs ~1 min there and its warm steps are ~6x slower — else the batched MJX rollout."""
+    if backend not in BACKENDS:
+        raise ChatDynError(f"pedestrian backend {backend!r}: expected one of {', '.join(BACKENDS)}")
+    if backend == "auto":
+        return "native" if all(d.platform == "cpu" for d in devices) else "mjx"
+    return backend
+
+
+def rollout(policy: Policy, paths: list[np.ndarray], key: jax.Array, devices: int | None = None,
+            backend: str = "auto") -> dict:
     """Roll the policy out along xy paths sampled at 30 Hz (each (L_i, 2)).
 
     Returns arrays of shape (N, n_frames, ...) with n_frames the padded length: qpos, qvel, xpos (15
-    bodies), xquat (wxyz) and fell; frame 0 is the start state."""
+    bodies), xquat (wxyz) and fell; frame 0 is the start state. backend: see `backend_for`."""
     paths = [np.asarray(p, np.float32) for p in paths]
     for i, p in enumerate(paths):
         if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 2 or not np.isfinite(p).all():
             raise PlanError(f"pedestrian path {i}: expected finite (L >= 2, 2) xy points at 30 Hz, got {p.shape}")
     n_frames = int(np.ceil(max(p.shape[0] for p in paths) / FRAME_MULTIPLE) * FRAME_MULTIPLE)
-    env, run = _rollout_fn(policy.env_config, policy.hidden, n_frames)
+    devs = tuple(par.devices(devices))
+    if backend_for(backend, devs) == "native":
+        from chatdyn.pedestrian.native import native_env, rollout_native  # lazy: native imports this module
+
+        L = native_env(rollout_env_config(policy.env_config, n_frames)).path_len
+        padded = np.stack([np.concatenate([p, np.repeat(p[-1:], L - p.shape[0], 0)]) for p in paths])
+        return rollout_native(policy, padded, n_frames, key)
+    env, run = _rollout_fn(policy.env_config, policy.hidden, n_frames, devs)
     _check_policy(policy, env)
-    n = max(MIN_BATCH, 1 << (len(paths) - 1).bit_length())
+    n = par.padded_size(max(MIN_BATCH, 1 << (len(paths) - 1).bit_length()), len(devs))
     padded = [np.concatenate([p, np.repeat(p[-1:], env.path_len - p.shape[0], 0)]) for p in paths]
     padded += [padded[0]] * (n - len(paths))
-    out = run(policy.params, policy.obs_stats, jnp.asarray(np.stack(padded)), jax.random.split(key, n))
-    return {k: np.asarray(v)[: len(paths)] for k, v in jax.device_get(out).items()}
+    mesh = par.make_mesh(list(devs))
+    out = run(*par.replicate((policy.params, policy.obs_stats), mesh),
+              *par.shard((np.stack(padded), np.asarray(jax.random.split(key, n))), mesh))
+    return {k: np.asarray(v)[: len(paths)] for k, v in par.to_host(out).items()}
 
 
 def resample_30hz(t: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -183,8 +218,11 @@ def resample_30hz(t: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarr
 
 
 def track_pedestrians(plans: list[ScenePlan], params=None, key: jax.Array | None = None,
-                      weights: str | Path | None = None) -> list[ScenePlan]:
-    """Execute every pedestrian of every plan in one batched rollout; returns new plans (inputs untouched)."""
+                      weights: str | Path | None = None, devices: int | None = None,
+                      backend: str = "auto") -> list[ScenePlan]:
+    """Execute every pedestrian of every plan in one batched rollout; returns new plans (inputs
+    untouched). The batch is split over `devices` (a count; None = all visible). backend: 'auto'
+    (C MuJoCo on CPU, MJX on accelerators), 'mjx' or 'native'."""
     out = [copy.deepcopy(p) for p in plans]
     jobs = [(pi, a) for pi, p in enumerate(out) for a in p.actors if a.kind == "pedestrian"]
     if not jobs:
@@ -203,7 +241,9 @@ def track_pedestrians(plans: list[ScenePlan], params=None, key: jax.Array | None
             raise PlanError(f"plan {pi} pedestrian {a.id}: trajectory shorter than one 30 Hz frame")
         times.append(tt)
         paths.append(xy)
-    rec = rollout(policy, paths, key)
+    devs = tuple(par.devices(devices))
+    used = backend_for(backend, devs)
+    rec = rollout(policy, paths, key, devices, used)
     r4 = lambda x: np.round(np.asarray(x, np.float64), 4).tolist()  # noqa: E731
     for j, (pi, a) in enumerate(jobs):
         m = len(times[j])
@@ -214,10 +254,10 @@ def track_pedestrians(plans: list[ScenePlan], params=None, key: jax.Array | None
         err = float(np.mean(np.linalg.norm(xpos[:, 0, :2] - paths[j], axis=1)))
         a.extra = {**a.extra, "bodies": list(H.BODY_NAMES), "body_pos": r4(xpos), "body_rot": r4(xquat),
                    "joints": list(H.JOINT_NAMES), "joint_angles": r4(qpos[:, 7:]),
-                   "executor": {"kind": "pedestrian", "fps": FPS, "fell": bool(rec["fell"][j, :m].any()),
+                   "executor": {"kind": "pedestrian", "fps": FPS, "physics": "mujoco" if used == "native" else "mjx", "fell": bool(rec["fell"][j, :m].any()),
                                 "mean_follow_err": round(err, 4)}}
     return out
 
 
-__all__ = ["Policy", "WEIGHTS", "load_policy", "as_policy", "hidden_sizes", "rollout", "rollout_env_config",
+__all__ = ["BACKENDS", "backend_for", "Policy", "WEIGHTS", "load_policy", "as_policy", "hidden_sizes", "rollout", "rollout_env_config",
            "resample_30hz", "track_pedestrians"]

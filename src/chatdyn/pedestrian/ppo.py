@@ -13,6 +13,14 @@ about 33 MB.
 Non-finite samples (a simulation the env could not save) are masked out of the losses, the
 observation statistics and the discriminator, counted in the metrics (`nonfinite`), and their envs
 reset; a non-finite loss stops training with an error before anything is checkpointed.
+
+Data parallel over the devices of a mesh (chatdyn.parallel; all visible devices by default, a mesh
+of one on one device): every device steps num_envs / D envs and keeps its rollout shard; each
+minibatch is split over the devices, PPO gradients are summed from per-device shares of the
+minibatch means (advantage normalisation and the valid count taken over the whole minibatch),
+discriminator gradients and metrics averaged, observation statistics merged from all shards, so
+the Learner (what is checkpointed) stays identical on every device and has the same layout for
+any device count.
 """
 
 from __future__ import annotations
@@ -20,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any, Callable
 
 import jax
@@ -27,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from chatdyn import parallel as par
 from chatdyn.errors import ChatDynError
 from chatdyn.pedestrian import amp
 from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv, make_env
@@ -112,8 +122,19 @@ class Trainer:
     iteration: Callable  # (learner, env_state, hist) -> (learner, env_state, hist, metrics)
     policy_net: Any
     expert_feats: np.ndarray
+    mesh: Any = None  # the devices `iteration` runs on (data parallel)
+
+    def place(self, learner: "Learner", env_state=None, hist=None):
+        """The learner replicated and the env batch split over the mesh (what `iteration` takes)."""
+        learner = par.replicate(learner, self.mesh)
+        if env_state is None:
+            return learner
+        return learner, par.shard(env_state, self.mesh), par.shard(hist, self.mesh)
 
     def save(self, ckpt_dir: str, learner: "Learner", keep: int = 2) -> None:
+        learner = par.to_host(learner)  # every process joins the gather; the first writes
+        if jax.process_index() != 0:
+            return
         checkpoint.save(ckpt_dir, int(learner.iteration), learner, config=self.config, keep=keep, compact=_compact,
                         extra={"env_steps": int(learner.iteration) * self.config.num_envs * self.config.rollout_len})
 
@@ -127,6 +148,7 @@ class Trainer:
             learner = jax.tree_util.tree_map(jnp.asarray, learner)
         k_env = jax.random.fold_in(learner.key, int(learner.iteration))
         env_state, hist = self.init_envs(k_env)
+        learner = par.replicate(learner, self.mesh)
         start, done_iters, history = time.time(), 0, []
         while True:
             if iterations is not None and done_iters >= iterations:
@@ -202,14 +224,22 @@ def restore_checkpoint_file(path) -> tuple[Learner, int, dict, dict]:
     return jax.tree_util.tree_map(jnp.asarray, learner), step, config, extra
 
 
-def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None) -> Trainer:
+def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, devices=None) -> Trainer:
+    """The Trainer; `devices` (a count, a device list or a Mesh; None = all visible) run it data
+    parallel: num_envs must be a multiple of their number."""
     cfg = config
-    env = env if env is not None else make_env(cfg.env)
-    B, T, W = cfg.num_envs, cfg.rollout_len, cfg.amp_window
+    mesh = par.make_mesh(devices)
+    D = par.size(mesh)
+    B_all, T, W = cfg.num_envs, cfg.rollout_len, cfg.amp_window
+    B = par.check_divisible("num_envs", B_all, mesh)  # envs on each device
     n_mb = cfg.num_minibatches
+    if (B_all * T) % n_mb:
+        raise ValueError(f"num_envs * rollout_len ({B_all * T}) must divide into {n_mb} minibatches")
     if (B * T) % n_mb:
-        raise ValueError(f"num_envs * rollout_len ({B * T}) must divide into {n_mb} minibatches")
-    mb = B * T // n_mb
+        raise par.DeviceCountError(f"num_envs / devices * rollout_len ({B} * {T}) must divide into {n_mb} "
+                                   f"minibatches; use fewer devices or more envs")
+    env = env if env is not None else make_env(cfg.env)
+    mb = B * T // n_mb  # this device's share of a minibatch
     expert = amp.expert_features(_library_of(env))
     feat_mean = jnp.asarray(expert.mean(0))
     feat_std = jnp.asarray(expert.std(0) + 1e-3)
@@ -226,17 +256,19 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None) -> 
     def norm_feat(f):
         return (f - feat_mean) / feat_std
 
-    @jax.jit
-    def init_envs(key):
-        s = v_reset(jax.random.split(key, B))
+    @partial(jax.jit, out_shardings=par.sharding(mesh))
+    def init_envs(key):  # all envs, split over the devices
+        s = v_reset(jax.random.split(key, B_all))
         return s, jnp.repeat(norm_feat(s.info["amp_feat"])[:, None], W, axis=1)
 
     def policy_dist(pp, obs_n):
         return policy_net.apply(pp["mlp"], obs_n), pp["log_std"]
 
     def rollout(learner, env_state, hist, key):
+        """All envs (the whole batch: XLA's partitioner splits it over the devices of the mesh)."""
+        nb = hist.shape[0]
         k_pool, k_act = jax.random.split(key)
-        pool = v_reset(jax.random.split(k_pool, B))  # fresh starts for envs that finish in this rollout
+        pool = v_reset(jax.random.split(k_pool, nb))  # fresh starts for envs that finish in this rollout
         pool_hist = jnp.repeat(norm_feat(pool.info["amp_feat"])[:, None], W, axis=1)
 
         def one(carry, k):
@@ -257,7 +289,7 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None) -> 
             zero = lambda x: jnp.where(valid.reshape((-1,) + (1,) * (x.ndim - 1)), x, 0.0)  # noqa: E731
             tr = {"obs": obs, "action": zero(a), "logp": zero(logp), "value": zero(v), "v_next": zero(v_next),
                   "r_task": zero(s2.reward), "done": jnp.where(valid, s2.done, 1.0),
-                  "trunc": jnp.where(valid, s2.info["truncation"], 0.0), "amp": zero(h2.reshape(B, -1)),
+                  "trunc": jnp.where(valid, s2.info["truncation"], 0.0), "amp": zero(h2.reshape(nb, -1)),
                   "valid": valid.astype(jnp.float32), "deviation": zero(s2.metrics["deviation"]),
                   "fell": zero(s2.metrics["fell"]), "blown_up": s2.metrics["blown_up"]}
             done = (s2.done > 0) | ~valid
@@ -281,27 +313,34 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None) -> 
         _, adv = jax.lax.scan(back, jnp.zeros(B), (delta, traj["done"]), reverse=True)
         return adv, adv + traj["value"]
 
-    def ppo_loss(pp, vp, obs_stats, batch):
+    def minibatch_norm(batch):
+        """Valid count and advantage moments of the whole minibatch (all devices' shares)."""
         w = batch["valid"]
-        n = jnp.maximum(jnp.sum(w), 1.0)
+        n = jnp.maximum(par.psum(jnp.sum(w)), 1.0)
+        adv_mean = par.psum(jnp.sum(w * batch["adv"])) / n
+        adv_std = jnp.sqrt(par.psum(jnp.sum(w * (batch["adv"] - adv_mean) ** 2)) / n)
+        return n, adv_mean, adv_std
+
+    def ppo_loss(pp, vp, obs_stats, batch, norm):
+        """This device's share of the minibatch loss: the shares sum to the full minibatch's loss."""
+        n, adv_mean, adv_std = norm
+        w = batch["valid"]
         wmean = lambda x: jnp.sum(w * x) / n  # noqa: E731
         obs_n = normalize.normalize(obs_stats, batch["obs"])
         mean, log_std = policy_dist(pp, obs_n)
         logp = _gauss_logp(mean, log_std, batch["action"])
         ratio = jnp.exp(jnp.where(w > 0, logp - batch["logp"], 0.0))
-        adv_mean = wmean(batch["adv"])
-        adv = (batch["adv"] - adv_mean) / (jnp.sqrt(wmean((batch["adv"] - adv_mean) ** 2)) + 1e-8)
+        adv = (batch["adv"] - adv_mean) / (adv_std + 1e-8)
         pg = -wmean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
         v = value_net.apply(vp, obs_n)[:, 0]
         vl = wmean((v - batch["ret"]) ** 2)
         ent = jnp.sum(log_std + 0.5 * jnp.log(2 * jnp.pi * jnp.e))
-        return pg + cfg.value_coef * vl - cfg.entropy_coef * ent, {
-            "policy_loss": pg, "value_loss": vl, "entropy": ent, "clip_frac": wmean(jnp.abs(ratio - 1) > cfg.clip_eps)}
+        return pg + cfg.value_coef * vl - cfg.entropy_coef * ent / D, {
+            "policy_loss": pg, "value_loss": vl, "entropy": ent / D, "clip_frac": wmean(jnp.abs(ratio - 1) > cfg.clip_eps)}
 
-    @jax.jit
-    def iteration(learner, env_state, hist):
-        key, k_roll, k_upd = jax.random.split(learner.key, 3)
-        env_state, hist, traj = rollout(learner, env_state, hist, k_roll)
+    def local_update(learner, traj, k_upd):
+        """One device: its rollout shard (T, num_envs / D) through GAE and the minibatch epochs."""
+        k_upd = par.device_key(k_upd)
         r_style = amp.style_reward(disc_net, learner.disc, traj["amp"]) if cfg.use_amp else jnp.zeros_like(traj["r_task"])
         r_style = r_style * traj["valid"]
         reward = cfg.w_task * traj["r_task"] + (cfg.w_amp * r_style if cfg.use_amp else 0.0)
@@ -315,8 +354,8 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None) -> 
                 l, = c
                 idx, kk = idx_k
                 batch = jax.tree_util.tree_map(lambda x: x[idx], flat)
-                (loss, pm), (gp, gv) = jax.value_and_grad(ppo_loss, argnums=(0, 1), has_aux=True)(
-                    l.policy, l.value, l.obs_stats, batch)
+                (loss, pm), (gp, gv) = par.psum(jax.value_and_grad(ppo_loss, argnums=(0, 1), has_aux=True)(
+                    l.policy, l.value, l.obs_stats, batch, minibatch_norm(batch)))
                 up, op = tx_p.update(gp, l.opt_policy, l.policy)
                 uv, ov = tx_v.update(gv, l.opt_value, l.value)
                 l = dataclasses.replace(l, policy=optax.apply_updates(l.policy, up), opt_policy=op,
@@ -328,6 +367,7 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None) -> 
                         lambda dp: amp.disc_loss(disc_net, dp, e_win, batch["amp"], cfg.disc_grad_penalty,
                                                  policy_weight=batch["valid"]),
                         has_aux=True)(l.disc)
+                    dm, gd = par.pmean((dm, gd))
                     ud, od = tx_d.update(gd, l.opt_disc, l.disc)
                     l = dataclasses.replace(l, disc=optax.apply_updates(l.disc, ud), opt_disc=od)
                     pm = dict(pm, **dm)
@@ -338,17 +378,33 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None) -> 
             return (l,), pm
 
         (learner,), pm = jax.lax.scan(epoch, (learner,), jax.random.split(k_upd, cfg.update_epochs))
-        stats = normalize.update(learner.obs_stats, traj["obs"], mask=traj["valid"])
-        learner = dataclasses.replace(learner, obs_stats=stats, key=key, iteration=learner.iteration + 1)
+        stats = par.update_stats(learner.obs_stats, traj["obs"], mask=traj["valid"])  # all shards' samples
+        learner = dataclasses.replace(learner, obs_stats=stats, iteration=learner.iteration + 1)
         metrics = {k: jnp.mean(v) for k, v in pm.items()}
-        ended = jnp.maximum(jnp.sum(traj["done"]), 1.0)
-        metrics.update(reward=jnp.mean(reward), task_reward=jnp.mean(traj["r_task"]), style_reward=jnp.mean(r_style),
-                       deviation=jnp.mean(traj["deviation"]), fall_rate=jnp.sum(traj["fell"]) / ended,
-                       episodes_ended=jnp.sum(traj["done"]), mean_episode_len=B * T / ended, nonfinite=jnp.sum(1.0 - traj["valid"]),
-                       blown_up=jnp.sum(traj["blown_up"]))
-        return learner, env_state, hist, metrics
+        means = par.pmean({"reward": jnp.mean(reward), "task_reward": jnp.mean(traj["r_task"]),
+                           "style_reward": jnp.mean(r_style), "deviation": jnp.mean(traj["deviation"])})
+        sums = par.psum({"fell": jnp.sum(traj["fell"]), "episodes_ended": jnp.sum(traj["done"]),
+                         "nonfinite": jnp.sum(1.0 - traj["valid"]), "blown_up": jnp.sum(traj["blown_up"])})
+        ended = jnp.maximum(sums["episodes_ended"], 1.0)
+        metrics.update(means, fall_rate=sums.pop("fell") / ended, mean_episode_len=B_all * T / ended, **sums)
+        return learner, metrics
 
-    return Trainer(cfg, env, init, init_envs, iteration, policy_net, expert)
+    rep, rows, steps_rows = par.P(), par.P(par.DATA), par.P(None, par.DATA)
+    update = par.data_parallel(local_update, mesh, (rep, steps_rows, rep), (rep, rep))
+    on_mesh = lambda tree, spec: jax.lax.with_sharding_constraint(tree, par.sharding(mesh, spec))  # noqa: E731
+
+    @jax.jit
+    def iteration(learner, env_state, hist):
+        # The rollout is written for the whole batch and partitioned by XLA (the env batch is split
+        # over the devices and the MJX step has no cross-env terms); the update is an explicit
+        # per-device program (shard_map) with the cross-device sums written out. shard_map around
+        # the MJX step crashes XLA's CPU compiler (jax 0.11.2), automatic partitioning does not.
+        key, k_roll, k_upd = jax.random.split(learner.key, 3)
+        env_state, hist, traj = rollout(learner, on_mesh(env_state, rows), on_mesh(hist, rows), k_roll)
+        learner, metrics = update(learner, on_mesh(traj, steps_rows), k_upd)
+        learner = dataclasses.replace(learner, key=key)
+        return learner, on_mesh(env_state, rows), on_mesh(hist, rows), metrics
+    return Trainer(cfg, env, init, init_envs, iteration, policy_net, expert, mesh)
 
 
 def _library_of(env: PedestrianEnv):

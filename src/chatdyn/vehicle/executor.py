@@ -1,7 +1,8 @@
 """Vehicle executor: every vehicle of many plans tracked in ONE jit-compiled, batched rollout.
 
 Plans are padded to a few fixed shapes (frames to the next of 64/128/256/..., vehicles to the next
-power of two >= 8) so compiled rollouts are reused across calls. Each vehicle actor gains
+power of two >= 8, then to a multiple of the device count) so compiled rollouts are reused across
+calls. The batch is split over the visible devices (chatdyn.parallel; one device: a mesh of one). Each vehicle actor gains
 `frames` = {"t", "x", "y", "heading", "speed", "steer", "accel"}: the executed bicycle-model
 states, one per planned frame (frame 0 is the plan's first frame); `trajectory` stays as planned.
 """
@@ -17,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import parallel as par
 from ..errors import PlanError
 from ..rl import checkpoint as ckpt
 from ..rl import normalize
@@ -67,10 +69,19 @@ def env_config(meta: dict | None) -> tuple[E.EnvConfig, tuple]:
     return env_cfg, (tuple(config.actor_hidden) if config else ())
 
 
+def rollout_fn(controller: str, env_cfg: E.EnvConfig, hidden: tuple, devices: int | None = 1):
+    """One jitted batched rollout per controller/config/devices; shapes are padded so it rarely
+    recompiles. With several `devices` (None = all visible) the batch, which must then be a
+    multiple of their number, is split over them (each rolls out its share; no communication)."""
+    return _rollout_fn(controller, env_cfg, hidden, tuple(par.devices(devices)))
+
+
 @lru_cache(maxsize=16)
-def rollout_fn(controller: str, env_cfg: E.EnvConfig, hidden: tuple):
-    """One jitted batched rollout per controller/config; shapes are padded so it rarely recompiles."""
+def _rollout_fn(controller: str, env_cfg: E.EnvConfig, hidden: tuple, devices: tuple):
     from .td3 import policy_fn
+
+    mesh = par.make_mesh(list(devices))
+    rep, rows = par.P(), par.P(par.DATA)
 
     def one(policy_params, ref, params, obstacles, n_steps):
         s0 = E.reset(env_cfg, jax.random.PRNGKey(0), ref, obstacles, params)
@@ -84,17 +95,21 @@ def rollout_fn(controller: str, env_cfg: E.EnvConfig, hidden: tuple):
     @partial(jax.jit, static_argnums=4)
     def batched(policy_params, refs, params, obstacles, n_steps):
         """Frames (batch, n_steps + 1) of every reference; `obstacles` batched Obstacles or None."""
+        par.check_divisible("the rollout batch", params.shape[0], mesh)
         if obstacles is None:
-            return jax.vmap(lambda r, p: one(policy_params, r, p, None, n_steps))(refs, params)
-        return jax.vmap(lambda r, p, o: one(policy_params, r, p, o, n_steps))(refs, params, obstacles)
+            local = lambda pp, r, p: jax.vmap(lambda r, p: one(pp, r, p, None, n_steps))(r, p)  # noqa: E731
+            return par.data_parallel(local, mesh, (rep, rows, rows), rows)(policy_params, refs, params)
+        local = lambda pp, r, p, o: jax.vmap(lambda r, p, o: one(pp, r, p, o, n_steps))(r, p, o)  # noqa: E731
+        return par.data_parallel(local, mesh, (rep, rows, rows, rows), rows)(policy_params, refs, params, obstacles)
 
     return batched
 
 
 def track_plans(plans: list[ScenePlan], params: dict | None = None, controller: str = "td3",
-                meta: dict | None = None) -> list[ScenePlan]:
+                meta: dict | None = None, devices: int | None = None) -> list[ScenePlan]:
     """Execute every vehicle of every plan; returns new plans (inputs untouched). Pedestrians are
-    left as planned and each plan that has any gets a note saying they were not executed here."""
+    left as planned and each plan that has any gets a note saying they were not executed here.
+    The batch is split over `devices` (a count; None = all visible, or the active default device)."""
     if controller != "td3" and controller not in B.CONTROLLERS:
         raise PlanError(f"unknown vehicle controller {controller!r}; choose td3 or one of {sorted(B.CONTROLLERS)}")
     if controller == "td3" and params is None:
@@ -119,12 +134,16 @@ def track_plans(plans: list[ScenePlan], params: dict | None = None, controller: 
             raise PlanError(f"plan {pi} actor {a.id}: dt {a.trajectory.dt:g} s, the vehicle executor runs at "
                             f"{env_cfg.limits.dt:g} s")
     horizon = _bucket(max(len(a.trajectory) for _, _, a in jobs), FRAME_BUCKETS)
-    n = max(8, 1 << (len(jobs) - 1).bit_length())
+    devs = par.devices(devices)
+    n = par.padded_size(max(8, 1 << (len(jobs) - 1).bit_length()), len(devs))
     refs = [pad_trajectory(a.trajectory, horizon) for _, _, a in jobs]
     refs += [refs[0]] * (n - len(jobs))
     vparams = np.stack([vehicle_params(a.length, a.width) for _, _, a in jobs] + [vehicle_params(4.5, 1.8)] * (n - len(jobs)))
-    fn = rollout_fn(controller, env_cfg, hidden)
-    frames = jax.device_get(fn(params if controller == "td3" else {}, stack(refs), jnp.asarray(vparams), None, horizon - 1))
+    fn = _rollout_fn(controller, env_cfg, hidden, tuple(devs))
+    mesh = par.make_mesh(devs)
+    policy = par.replicate(params if controller == "td3" else {}, mesh)
+    refs, vparams = par.shard(stack(refs), mesh), par.shard(np.asarray(vparams), mesh)
+    frames = par.to_host(fn(policy, refs, vparams, None, horizon - 1))
     for j, (pi, ai, a) in enumerate(jobs):
         m = len(a.trajectory)
         f = {k: np.round(np.asarray(frames[k][j, :m], np.float64), 4).tolist()

@@ -8,6 +8,14 @@ The "Xu et al." baseline is this trainer with `EnvConfig(history=False, action_m
 alpha=0)`. Variants that differ only in their env (ablations, Xu et al.) and share one observation
 size train together in ONE vmapped program (`make_train(..., envs={name: EnvConfig})`): the same
 iterations, updates and seeds for each, at about the device cost of one run.
+
+Data parallel over the devices of a mesh (chatdyn.parallel; all visible devices by default, a mesh
+of one on one device): every device steps num_envs / D envs and keeps its own replay shard
+(buffer_size / D rows, batch_size / D samples per update); gradients and observation statistics
+are averaged across devices, so parameters stay identical everywhere. The state keeps its
+single-device layout (env batch and buffer rows along their leading axis, split over the devices),
+so checkpoints look the same for any device count; the buffer's `ptr`/`size` count rows of all
+shards (D x a shard's), so a buffer checkpoint resumes exactly on the same device count.
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from .. import parallel as par
 from ..rl import checkpoint as ckpt
 from ..rl import normalize, replay
 from ..rl.networks import make_mlp
@@ -147,11 +156,30 @@ def _switch(envs: tuple, fn, variant, *args):
     return jax.lax.switch(variant, [partial(fn, c) for c in envs], *args)
 
 
-def make_fns(config: TD3Config, envs: tuple | None = None):
+def state_specs(state_axis: int = 0, buffer: bool = True) -> TrainState:
+    """PartitionSpecs (a pytree prefix of TrainState): env batch and replay rows split over the
+    devices, everything else replicated; `state_axis` 1 when variants are stacked in front."""
+    lead = [None] * state_axis
+    rows, rep = par.P(*lead, par.DATA), par.P()
+    buf = replay.Replay({k: rows for k in ("obs", "action", "reward", "next_obs", "discount")}, rep, rep) \
+        if buffer else None
+    return TrainState(rep, rep, rep, rep, rep, rep, rep, buf, rows, rep, rep, rep)
+
+
+def make_fns(config: TD3Config, envs: tuple | None = None, mesh=None):
     """(init(key, pool, variant) -> TrainState, chunk(state, pool) -> (state, metrics),
     evaluate(params, refs, variant)); `envs` (default: config.env alone) are the env variants
-    the `variant` index picks from; they must share one observation size."""
+    the `variant` index picks from; they must share one observation size.
+
+    `chunk` runs data parallel over `mesh` (chatdyn.parallel.make_mesh: a device count, a list or
+    a Mesh; None = all visible devices); its state must be placed with `state_specs` (make_train
+    does). `init` builds the whole (global) state; `evaluate` is an ordinary function."""
     envs = (config.env,) if envs is None else tuple(envs)
+    mesh = par.make_mesh(mesh)
+    n_dev = par.size(mesh)
+    n_local = par.check_divisible("num_envs", config.num_envs, mesh)
+    batch_local = par.check_divisible("batch_size", config.batch_size, mesh)
+    par.check_divisible("buffer_size", config.buffer_size, mesh)
     sizes = {E.obs_size(c) for c in envs}
     if len(sizes) != 1:
         raise ValueError(f"env variants trained together need one observation size, got {sorted(sizes)} "
@@ -168,7 +196,7 @@ def make_fns(config: TD3Config, envs: tuple | None = None):
 
     actor_tx = optax.adam(lr(config.actor_lr, n_actor))
     critic_tx = optax.chain(optax.clip_by_global_norm(10.0), optax.adam(lr(config.critic_lr, n_critic)))
-    n = config.num_envs
+    n = config.num_envs  # init builds all envs; the mapped functions see n_local of them
     sample_episode = lambda vi, k, pool: _switch(envs, lambda c, k, p: _sample_episode(config, c, k, p), vi, k, pool)
     step_env = lambda vi, s, a: _switch(envs, E.step, vi, s, a)
 
@@ -202,16 +230,17 @@ def make_fns(config: TD3Config, envs: tuple | None = None):
         nxt = jax.vmap(lambda s, a: step_env(ts.variant, s, a))(ts.env, act)
         discount = 1.0 - nxt.done * (1.0 - nxt.info["truncated"])
         batch = {"obs": obs, "action": act, "reward": nxt.reward, "next_obs": nxt.obs, "discount": discount}
-        fresh = jax.vmap(lambda k: sample_episode(ts.variant, k, pool))(jax.random.split(k_reset, n))
+        fresh = jax.vmap(lambda k: sample_episode(ts.variant, k, pool))(jax.random.split(k_reset, n_local))
         done = nxt.done > 0
         env_state = jax.tree.map(lambda a, b: jnp.where(done.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), fresh, nxt)
-        stats = normalize.update(ts.stats, obs)
+        stats = par.update_stats(ts.stats, obs)  # all devices' observations
         buf = replay.insert(ts.buffer, batch)
-        m = {"reward": jnp.mean(nxt.reward), "pos_err": jnp.mean(nxt.metrics["pos_err"]), "done": jnp.mean(nxt.done)}
+        m = par.pmean({"reward": jnp.mean(nxt.reward), "pos_err": jnp.mean(nxt.metrics["pos_err"]),
+                       "done": jnp.mean(nxt.done)})
         return dataclasses.replace(ts, env=env_state, stats=stats, buffer=buf), m
 
     def critic_update(ts: TrainState, key):
-        b = replay.sample(ts.buffer, key, config.batch_size)
+        b = replay.sample(ts.buffer, key, batch_local)
         obs_n = normalize.normalize(ts.stats, b["obs"])
         nobs_n = normalize.normalize(ts.stats, b["next_obs"])
         noise = jnp.clip(config.policy_noise * jax.random.normal(jax.random.fold_in(key, 1), b["action"].shape),
@@ -224,7 +253,7 @@ def make_fns(config: TD3Config, envs: tuple | None = None):
             q = q_values(cp, obs_n, b["action"])
             return jnp.mean((q - target[None]) ** 2)
 
-        l, g = jax.value_and_grad(loss)(ts.critic)
+        l, g = par.pmean(jax.value_and_grad(loss)(ts.critic))  # the full batch's loss and gradient
         upd, copt = critic_tx.update(g, ts.critic_opt, ts.critic)
         return dataclasses.replace(ts, critic=optax.apply_updates(ts.critic, upd), critic_opt=copt), (l, obs_n)
 
@@ -234,7 +263,7 @@ def make_fns(config: TD3Config, envs: tuple | None = None):
             q1 = jax.vmap(lambda p: critic.apply(p, jnp.concatenate([obs_n, a], -1))[..., 0])(ts.critic)[0]
             return -jnp.mean(q1)
 
-        l, g = jax.value_and_grad(loss)(ts.actor)
+        l, g = par.pmean(jax.value_and_grad(loss)(ts.actor))
         upd, aopt = actor_tx.update(g, ts.actor_opt, ts.actor)
         aparams = optax.apply_updates(ts.actor, upd)
         soft = lambda t, s: jax.tree.map(lambda x, y: (1 - config.tau) * x + config.tau * y, t, s)
@@ -264,15 +293,24 @@ def make_fns(config: TD3Config, envs: tuple | None = None):
         return dataclasses.replace(ts, **parts), {"critic_loss": cl, "actor_loss": al}
 
     def iteration(ts: TrainState, pool):
-        key, k_env, k_learn = jax.random.split(ts.key, 3)
-        ts, m_env = env_step(ts, k_env, pool)
-        ts, m_learn = learn(ts, k_learn)
+        key, k_env, k_learn = jax.random.split(ts.key, 3)  # ts.key stays the same on every device
+        ts, m_env = env_step(ts, par.device_key(k_env), pool)
+        ts, m_learn = learn(ts, par.device_key(k_learn))
         ts = dataclasses.replace(ts, key=key, iteration=ts.iteration + 1)
         return ts, {**m_env, **m_learn}
 
-    def chunk(ts: TrainState, pool):
+    def local_buffer(buf: replay.Replay) -> replay.Replay:  # ptr / size in this shard's rows
+        return replay.Replay(buf.data, buf.ptr // n_dev, buf.size // n_dev)
+
+    def global_buffer(buf: replay.Replay) -> replay.Replay:
+        return replay.Replay(buf.data, buf.ptr * n_dev, buf.size * n_dev)
+
+    def local_chunk(ts: TrainState, pool):
+        ts = dataclasses.replace(ts, buffer=local_buffer(ts.buffer))
         ts, ms = jax.lax.scan(lambda s, _: iteration(s, pool), ts, None, length=config.chunk)
-        return ts, jax.tree.map(jnp.mean, ms)
+        return dataclasses.replace(ts, buffer=global_buffer(ts.buffer)), jax.tree.map(jnp.mean, ms)
+
+    chunk = par.data_parallel(local_chunk, mesh, (state_specs(), par.P()), (state_specs(), par.P()))
 
     def evaluate(params, refs: Reference, variant=0):
         """Mean position / speed error of the deterministic policy on references (car, no obstacles,
@@ -307,25 +345,31 @@ def _ckpt_view(config: TD3Config, ts: TrainState) -> TrainState:
 
 
 def make_train(config: TD3Config, ckpt_dir: str | Path | None = None, minutes: float | None = None,
-               log=print, eval_every: int = 5, envs: dict | None = None):
+               log=print, eval_every: int = 5, envs: dict | None = None, devices=None):
     """`train(key) -> (params, metrics)`; resumes from `ckpt_dir`'s newest checkpoint when there is one.
 
     With `envs` ({name: EnvConfig}), every variant trains side by side in one vmapped program (same
     key, iterations and updates) and `params` is {name: params}; metrics carry a leading variant axis
-    in "state" and one history row per chunk with per-variant values under "<name>/<metric>"."""
+    in "state" and one history row per chunk with per-variant values under "<name>/<metric>".
+
+    `devices`: how many (or which) devices train data parallel; None = all visible."""
     names = list(envs) if envs else None
-    init, chunk, evaluate = make_fns(config, tuple(envs.values()) if envs else None)
+    mesh = par.make_mesh(devices)
+    init, chunk, evaluate = make_fns(config, tuple(envs.values()) if envs else None, mesh)
     pool = make_pool(config)
     eval_refs = reference_set(config.pool_seed + 7919, config.eval_refs, config.horizon)
     n_chunks = config.iterations // config.chunk
+    specs = state_specs(1 if names else 0)
+    shardings = jax.tree.map(lambda s: par.sharding(mesh, s), specs, is_leaf=lambda x: isinstance(x, par.P))
+    place = lambda ts: par.place(ts, mesh, specs)  # env batch and replay rows over the devices
     if names:
         variants = jnp.arange(len(names), dtype=jnp.int32)
-        init_all = jax.jit(lambda key, pool: jax.vmap(lambda v: init(key, pool, v))(variants))
+        init_all = jax.jit(lambda key, pool: jax.vmap(lambda v: init(key, pool, v))(variants), out_shardings=shardings)
         chunk_j = jax.jit(jax.vmap(chunk, in_axes=(0, None)), donate_argnums=0)
         eval_j = jax.jit(jax.vmap(evaluate, in_axes=(0, None, 0)))
         evaluate_all = lambda ts: eval_j(shipped_params(ts), eval_refs, ts.variant)
     else:
-        init_all = jax.jit(init)
+        init_all = jax.jit(init, out_shardings=shardings)
         chunk_j = jax.jit(chunk, donate_argnums=0)
         eval_j = jax.jit(evaluate)
         evaluate_all = lambda ts: eval_j(shipped_params(ts), eval_refs)
@@ -340,6 +384,7 @@ def make_train(config: TD3Config, ckpt_dir: str | Path | None = None, minutes: f
         ts = init_all(key, pool)
         start = 0
         if ckpt_dir is not None and ckpt.latest_step(ckpt_dir) is not None:
+            ts = par.to_host(ts)  # the template; restore fills it in
             restored, step, _, _ = ckpt.restore(ckpt_dir, _ckpt_view(config, ts))
             ts = restored if config.ckpt_buffer else dataclasses.replace(restored, buffer=ts.buffer)
             ts = jax.tree.map(jnp.asarray, ts)
@@ -347,6 +392,7 @@ def make_train(config: TD3Config, ckpt_dir: str | Path | None = None, minutes: f
                 ts = dataclasses.replace(ts, iteration=jnp.full_like(ts.iteration, step))
             start = step // config.chunk
             log(f"resumed from {ckpt_dir} at iteration {step}")
+            ts = place(ts)
         history = []
         for c in range(start, n_chunks):
             ts, m = chunk_j(ts, pool)
@@ -359,7 +405,9 @@ def make_train(config: TD3Config, ckpt_dir: str | Path | None = None, minutes: f
             log(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in m.items()))
             out_of_time = minutes is not None and time.time() - t0 > 60 * minutes
             if ckpt_dir is not None and ((c + 1) % config.ckpt_every == 0 or c + 1 == n_chunks or out_of_time):
-                ckpt.save(ckpt_dir, it, _ckpt_view(config, ts), config, keep=2)
+                host = par.to_host(_ckpt_view(config, ts))  # every process joins the gather
+                if jax.process_index() == 0:
+                    ckpt.save(ckpt_dir, it, host, config, keep=2)
             if out_of_time:
                 log(f"stopping after {minutes} min at iteration {it}")
                 break
