@@ -127,3 +127,17 @@ def test_disc_regularisation_terms():
     lr, _ = amp.disc_loss(disc, params, x, -x, logit_reg=0.5, weight_decay=0.0)
     np.testing.assert_allclose(float(wd - base), 0.5 * sum(float(jnp.sum(k**2)) for k in kernels), rtol=1e-4)
     np.testing.assert_allclose(float(lr - base), 0.5 * float(jnp.sum(kernels[-1] ** 2)), rtol=1e-4)
+
+
+def test_task_weight_ramps_in():
+    import dataclasses
+
+    from chatdyn.pedestrian import ppo
+
+    cfg = dataclasses.replace(ppo.TINY, task_warmup=10)
+    assert [round(float(ppo.reward_weights(cfg, i)[0]), 4) for i in (0, 5, 10, 50)] == [0.0, 0.25, 0.5, 0.5]
+    assert ppo.reward_weights(cfg, 0)[1] == cfg.w_amp
+    assert float(ppo.reward_weights(ppo.TINY, 0)[0]) == ppo.TINY.w_task  # off by default
+    # a checkpoint's config round-trips the new field; older configs without it get the default
+    assert ppo.config_from_dict(dataclasses.asdict(cfg)).task_warmup == 10
+    assert ppo.config_from_dict({"w_task": 0.5}).task_warmup == 0

@@ -34,6 +34,8 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", type=int, default=None)
     ap.add_argument("--num-envs", type=int, default=None)
     ap.add_argument("--no-amp", action="store_true", help="baseline: PPO on the task reward only")
+    ap.add_argument("--task-warmup", type=int, default=None,
+                    help="style first: ramp the task reward weight in over this many iterations (from iteration 0)")
     ap.add_argument("--log", type=Path, default=None, help="append one JSON line per iteration")
     ap.add_argument("--export", type=Path, default=None, help="write the policy weights (msgpack) at the end")
     ap.add_argument("--keep", type=int, default=2, help="checkpoints kept in --ckpt")
@@ -64,6 +66,8 @@ def main(argv=None) -> int:
         cfg = dataclasses.replace(cfg, num_envs=args.num_envs)
     if args.no_amp:
         cfg = dataclasses.replace(cfg, use_amp=False)
+    if args.task_warmup is not None:
+        cfg = dataclasses.replace(cfg, task_warmup=args.task_warmup)
     t0 = time.time()
     try:
         trainer = ppo.make_train(cfg, devices=devices)

@@ -68,6 +68,10 @@ class TrainConfig:
     amp_window: int = 2
     disc_grad_penalty: float = 5.0
     w_task: float = 0.5
+    # style first: the task weight ramps 0 -> w_task over this many iterations from iteration 0
+    # (0 = off). Run 2 (1582 iterations) let the task reward shape the gait while the discriminator
+    # had already won; a from-scratch run can learn the clips' motion before it is asked to follow.
+    task_warmup: int = 0
     w_amp: float = 0.5
     use_amp: bool = True
     checkpoint_every: int = 50
@@ -91,6 +95,14 @@ class TrainingError(ChatDynError):
 def _compact(keypath: str) -> bool:
     """Optimizer moments are stored as bfloat16 in checkpoints (parameters stay float32)."""
     return keypath.startswith(".opt_")
+
+
+def reward_weights(cfg: TrainConfig, iteration) -> tuple[jax.Array, float]:
+    """(task, style) weights at an iteration: the task weight ramps in over cfg.task_warmup iterations."""
+    if cfg.task_warmup <= 0:
+        return jnp.asarray(cfg.w_task, jnp.float32), cfg.w_amp
+    ramp = jnp.clip(jnp.asarray(iteration, jnp.float32) / cfg.task_warmup, 0.0, 1.0)
+    return cfg.w_task * ramp, cfg.w_amp
 
 
 def _gauss_logp(mean, log_std, x):
@@ -343,7 +355,8 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
         k_upd = par.device_key(k_upd)
         r_style = amp.style_reward(disc_net, learner.disc, traj["amp"]) if cfg.use_amp else jnp.zeros_like(traj["r_task"])
         r_style = r_style * traj["valid"]
-        reward = cfg.w_task * traj["r_task"] + (cfg.w_amp * r_style if cfg.use_amp else 0.0)
+        w_task, w_amp = reward_weights(cfg, learner.iteration)
+        reward = w_task * traj["r_task"] + (w_amp * r_style if cfg.use_amp else 0.0)
         adv, ret = gae(traj, reward)
         adv, ret = adv * traj["valid"], ret * traj["valid"]
         flat = {k: traj[k].reshape((B * T,) + traj[k].shape[2:]) for k in ("obs", "action", "logp", "amp", "valid")}
