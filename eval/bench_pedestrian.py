@@ -111,21 +111,15 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None)
     ap.add_argument("--stability", action="store_true", help="random full-range actions from fallen starts")
     args = ap.parse_args(argv)
-    rows = []
     if args.stability:
-        for b in args.batches:
-            row = stability(b, args.steps)
-            print(json.dumps(row), flush=True)
-            rows.append(row)
-        if args.out:
-            with open(args.out, "w") as f:
-                json.dump(rows, f, indent=1)
-        return 0
-    for it in args.iterations:
-        for b in args.batches:
-            row = bench(b, args.steps, iterations=it or None)
-            print(json.dumps(row), flush=True)
-            rows.append(row)
+        runs = [lambda b=b: stability(b, args.steps) for b in args.batches]
+    else:
+        runs = [lambda b=b, it=it: bench(b, args.steps, iterations=it or None)
+                for it in args.iterations for b in args.batches]
+    rows = []
+    for run in runs:
+        rows.append(run())
+        print(json.dumps(rows[-1]), flush=True)
     if args.out:
         with open(args.out, "w") as f:
             json.dump(rows, f, indent=1)

@@ -159,7 +159,8 @@ def _rollout_fn(env_config: EnvConfig, hidden: tuple[int, ...], n_frames: int, d
     return env, run
 
 
-def _check_policy(policy: Policy, env: PedestrianEnv) -> None:
+def _check_policy(policy: Policy, env) -> None:
+    """The policy's input/output widths against an env's (PedestrianEnv or native.NativeEnv)."""
     first = policy.params["mlp"]["params"]
     names = sorted(first, key=lambda n: int(n.split("_")[-1]))
     n_in, n_out = int(first[names[0]]["kernel"].shape[0]), int(first[names[-1]]["kernel"].shape[1])

@@ -179,15 +179,6 @@ def _act_fn(hidden: tuple[int, ...], action_size: int, traj_points: int, traj_st
     return act
 
 
-def _check_policy(policy, env: NativeEnv) -> None:
-    first = policy.params["mlp"]["params"]
-    names = sorted(first, key=lambda n: int(n.split("_")[-1]))
-    n_in, n_out = int(first[names[0]]["kernel"].shape[0]), int(first[names[-1]]["kernel"].shape[1])
-    if n_in != env.obs_size or n_out != env.action_size:
-        raise ChatDynError(f"pedestrian policy maps {n_in} -> {n_out}, the env needs {env.obs_size} -> "
-                           f"{env.action_size} (trained with another EnvConfig?)")
-
-
 # -- physics ----------------------------------------------------------------------------------------
 def _bad_count(d: mujoco.MjData) -> int:
     return sum(int(d.warning[w].number) for w in _BAD_WARNINGS)
@@ -239,7 +230,7 @@ def rollout_native(policy, paths, n_frames: int, key) -> dict:
 
 def _rollout(policy, paths, n_frames: int, key) -> tuple[dict, np.ndarray]:
     """rollout_native's record and the per-frame blow-up marks (N, n_frames) bool."""
-    from chatdyn.pedestrian.executor import rollout_env_config
+    from chatdyn.pedestrian.executor import _check_policy, rollout_env_config
 
     n_frames = int(n_frames)
     if n_frames < 1:

@@ -679,21 +679,20 @@ async def plan_one(llm, instruction: str, graph: LaneGraph, spec: str, seed: int
     failures: list[str] = []
     for attempt in range(cfg.placement_retries + 1):
         try:
-            plan = await _plan_attempt(llm, instruction, graph, spec, seed, cfg, summary, planner_name, attempt)
+            plan = await _plan_attempt(llm, instruction, graph, spec, seed, cfg, summary, planner_name, attempt, t0)
         except PlacementError as e:
             failures.append(str(e))
             continue
         if failures:
             plan.notes.insert(0, f"start poses drawn {attempt + 1} times: earlier draws failed ({'; '.join(failures)})")
-        plan.extra["planning_seconds"] = round(time.perf_counter() - t0, 4)
         return plan
     n = len(failures)
     raise PlacementError(f"{failures[-1]} ({n} draw{'s' if n > 1 else ''} of the start poses tried)")
 
 
 async def _plan_attempt(llm, instruction: str, graph: LaneGraph, spec: str, seed: int, cfg: PlanConfig,
-                        summary: str, planner_name: str, attempt: int) -> ScenePlan:
-    t0 = time.perf_counter()
+                        summary: str, planner_name: str, attempt: int, t0: float) -> ScenePlan:
+    """One draw of the scene; planning_seconds counts from t0 (the first draw's start)."""
     entropy = [int(seed), _stable_hash(instruction)] + ([attempt] if attempt else [])  # attempt 0: as before
     rng = np.random.default_rng(np.random.SeedSequence(entropy))
     box: dict[str, Scene] = {}

@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import ChatDynError, PlanError
+from ..plan.cli import add_llm_options, llm_from_args
 
 STAGES = (("plan", "planning"), ("vehicles", "vehicle rollout"), ("pedestrians", "pedestrian rollout"),
           ("export", "export"))
@@ -28,12 +29,7 @@ def register(sub):
     p.add_argument("--map", default="procedural:intersection", help="map spec (default procedural:intersection)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--seed", type=int, default=0, help="seed of the first scene (scene i uses seed + i)")
-    p.add_argument("--llm", choices=["auto", "offline", "openai"], default="auto",
-                   help="offline planner, an OpenAI-compatible server (CHATDYN_LLM_* variables), or auto "
-                        "(the server when one is configured)")
-    p.add_argument("--llm-base-url", default=None, help="server URL, e.g. http://localhost:8000/v1 (overrides the env)")
-    p.add_argument("--llm-model", default=None, help="model name (overrides CHATDYN_LLM_MODEL)")
-    p.add_argument("--duration", type=float, default=None, help="scene length in seconds (default 12)")
+    add_llm_options(p)
     p.add_argument("--device", default=None, help="JAX device for the rollouts: cpu or gpu (default: JAX's choice)")
     p.add_argument("--no-video", action="store_true", help="skip the bird's-eye video (the slowest export)")
     p.add_argument("--no-viewer", action="store_true", help="skip index.html")
@@ -69,16 +65,6 @@ def _inputs(args) -> tuple[list[str], bool]:
     if not words:
         raise ChatDynError('no instruction: chatdyn generate "a car turns left" --out DIR (or --file instructions.txt)')
     return [" ".join(words)], False
-
-
-def _llm(args):
-    llm = None if args.llm == "auto" else args.llm
-    if args.llm_base_url or args.llm_model:
-        from ..plan.llm import LLMConfig
-
-        if args.llm != "offline":
-            llm = LLMConfig.from_env(base_url=args.llm_base_url, model=args.llm_model)
-    return llm
 
 
 class _Bar:
@@ -144,7 +130,7 @@ def run(args) -> int:
         raise ChatDynError(f"--video-fps must be positive, got {args.video_fps:g}")
     console = Console(stderr=False)
     with _Bar(console) as bar:
-        result = generate(instructions, args.map, seed=args.seed, llm=_llm(args), device=args.device,
+        result = generate(instructions, args.map, seed=args.seed, llm=llm_from_args(args), device=args.device,
                           duration=args.duration, progress=bar)
         if not batch and not result.results[0].ok:
             r = result.results[0]
