@@ -1,6 +1,7 @@
 # One GPU call (device `run` tool, carry .whl and .pedclips): pedestrian PPO + AMP, full config.
 #   bash eval/results/pedestrian_gpu_run.sh 3.4          # from scratch, 3.4 min of training
-#   RESUME=1 bash eval/results/pedestrian_gpu_run.sh 8   # continue from train/checkpoints/pedestrian
+#   RESUME=1 bash eval/results/pedestrian_gpu_run.sh 8   # continue from train/checkpoints/pedestrian (git-ignored:
+#                                                        # also carry train/checkpoints)
 #   EVAL=1 BENCH=1 ...   # then evaluate the export on the GPU (~1 min) and bench the env (~2 min): budget for them
 # Brings back $OUT/ckpt/ckpt_*.msgpack (~10 MB, copy it to train/checkpoints/pedestrian/), the export
 # $OUT/policy.msgpack (~3 MB) and the learning curve $OUT/pedestrian_train_log.jsonl.
