@@ -8,8 +8,9 @@ Each call restores the newest checkpoint in --ckpt (if any), trains for --minute
 training loop, compile included) or --iterations, and checkpoints (every `checkpoint_every`
 iterations and at the end, keeping the newest --keep); a training run spans several calls.
 With --config full a checkpoint is about 10 MB (Adam moments in bfloat16), so it can come back from
-a GPU call and be committed. Ship a policy only once it meets the targets of eval/pedestrian_eval.py:
-copy the export to src/chatdyn/pedestrian/weights/policy.msgpack.
+a GPU call as one file (train/checkpoints/ is git-ignored: carry it to resume). To ship a policy, copy the
+export to src/chatdyn/pedestrian/weights/policy.msgpack and record its command and eval/pedestrian_eval.py
+figures in policy.json beside it (marked interim while it misses the targets).
 
 --devices N trains data parallel on the first N visible devices (default: all): each device steps
 num_envs / N envs; checkpoints look the same for any N, so a run may resume on another device

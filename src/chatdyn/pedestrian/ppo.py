@@ -7,7 +7,7 @@ Reward: R = w_task * exp(-2 |p_hat - p|) + w_amp * AMP style reward.
 Checkpoints keep everything a resume needs (parameters, Adam moments, observation statistics,
 PRNG key, iteration) with the moments stored as bfloat16: with the "full" sizes (policy 1024-512 as
 in AMP, value and discriminator 512-256) that is about 10 MB, small enough to bring back from a
-GPU call and commit. The paper's 2048-1024 policy ("paper" config, value and discriminator 1024-512) makes
+GPU call (one $OUT file; kept out of git, train/checkpoints/ is ignored). The paper's 2048-1024 policy ("paper" config, value and discriminator 1024-512) makes
 about 33 MB.
 
 Non-finite samples (a simulation the env could not save) are masked out of the losses, the

@@ -2,7 +2,8 @@
 
 Plans are padded to a few fixed shapes (frames to the next of 64/128/256/..., vehicles to the next
 power of two >= 8, then to a multiple of the device count) so compiled rollouts are reused across
-calls. The batch is split over the visible devices (chatdyn.parallel; one device: a mesh of one). Each vehicle actor gains
+calls. The batch is split over the visible devices (chatdyn.parallel; one device: a mesh of one).
+Each vehicle actor gains
 `frames` = {"t", "x", "y", "heading", "speed", "steer", "accel"}: the executed bicycle-model
 states, one per planned frame (frame 0 is the plan's first frame); `trajectory` stays as planned.
 """
