@@ -65,7 +65,7 @@ class Clock:
         self.wall, self.cpu = time.perf_counter() - self.w, time.process_time() - self.c
 
 
-def bench_size(n: int, graph, duration: float, max_plan: int, device, out_root: Path) -> dict:
+def bench_size(n: int, graph, duration: float, max_plan: int, device, out_root: Path, video: bool = True) -> dict:
     n_plan = n if max_plan <= 0 else min(n, max_plan)
     texts = [INSTRUCTIONS[i % len(INSTRUCTIONS)] for i in range(n_plan)]
     with Clock() as plan_clock:
@@ -90,7 +90,7 @@ def bench_size(n: int, graph, duration: float, max_plan: int, device, out_root: 
         with Clock() as export_clock:
             write_results(run, tmp, video=False, viewer=True, batch=True)
         video = None
-        if n == 1:
+        if n == 1 and video:
             from chatdyn.scene.video import render_video
 
             with Clock() as vc:
@@ -135,7 +135,7 @@ def table(rows: list[dict], e2e: list[dict], meta: dict) -> str:
              f"Scenes of up to 8 actors, {meta['duration']:g} s at 10 Hz on {MAP}, offline planner. "
              "Seconds are wall time (process CPU time in brackets; the machine is shared).", "",
              "| scenes | planned | actors (veh/ped) | planning | vehicle rollout warm | compile veh "
-             "| pedestrian rollout | check | export | scenes/s (excl. planning) | scenes/s (incl. planning) |",
+             "| pedestrians [rollout] | check | export | scenes/s (excl. planning) | scenes/s (incl. planning) |",
              "|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         w = r["warm"]
@@ -143,9 +143,11 @@ def table(rows: list[dict], e2e: list[dict], meta: dict) -> str:
             f"| {r['scenes']} | {r['planned']} | {r['actors']} ({r['vehicles']}/{r['pedestrians']}) "
             f"| {r['planning']['wall']:.2f} ({r['planning']['cpu']:.2f}) | {w['vehicles']:.2f} "
             f"| {r['compile']['vehicles']:.2f} "
-            f"| {w['pedestrians']:.2f} | {w['check']:.2f} | {r['export']['wall']:.2f} ({r['export']['cpu']:.2f}) "
+            f"| {w['pedestrians']:.2f} [{w.get('pedestrian_rollout', float('nan')):.2f}] | {w['check']:.2f} | {r['export']['wall']:.2f} ({r['export']['cpu']:.2f}) "
             f"| {r['scenes_per_s_warm_excl_planning']} | {r['scenes_per_s_incl_planning'] or '-'} |")
     lines.append("")
+    lines.append("The pedestrian column is the executor's whole call; in square brackets its batched rollout (physics + "
+                 "policy, results copied to the host), the rest is laying frames out per pedestrian.")
     ped = rows[0]
     if not ped["pedestrians_executed"]:
         lines.append(f"Pedestrians were not executed ({ped['pedestrian_reason']}): the pedestrian column is the "
@@ -177,6 +179,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-plan", type=int, default=64, help="plan at most this many scenes (0: all)")
     ap.add_argument("--device", default=None)
     ap.add_argument("--no-e2e", action="store_true", help="skip the fresh-process single-scene runs")
+    ap.add_argument("--no-video", action="store_true", help="skip timing one scene's video (no matplotlib needed)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
     args = ap.parse_args(argv)
     out = Path(args.out)
@@ -189,7 +192,7 @@ def main(argv=None) -> int:
             "command": "python eval/bench_generate.py " + " ".join(argv if argv is not None else sys.argv[1:])}
     rows = []
     for n in sizes:
-        r = bench_size(n, graph, args.duration, args.max_plan, args.device, out)
+        r = bench_size(n, graph, args.duration, args.max_plan, args.device, out, video=not args.no_video)
         rows.append(r)
         print(json.dumps(r), flush=True)
     e2e = [] if args.no_e2e else [end_to_end(args.duration, False, out), end_to_end(args.duration, True, out)]

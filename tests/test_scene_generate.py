@@ -173,7 +173,7 @@ def test_interaction_groups_are_adjacent_rows():
 def _fake_track_pedestrians(seen):
     """Stands in for the MJX executor: 30 Hz frames along the plan with a kinematic gait."""
 
-    def track(plans, params=None, key=None, weights=None):
+    def track(plans, params=None, key=None, weights=None, timings=None):
         out = []
         for p in plans:
             seen.append([a.id for a in p.actors])
@@ -221,7 +221,7 @@ def test_executed_pedestrians_merge_on_one_clock(monkeypatch, tmp_path):
 def test_pedestrian_executor_without_policy_is_noted(monkeypatch):
     import chatdyn.pedestrian.executor as P
 
-    def refuse(plans, params=None, key=None, weights=None):
+    def refuse(plans, params=None, key=None, weights=None, timings=None):
         raise ChatDynError("no trained pedestrian policy is shipped")
 
     monkeypatch.setattr(P, "track_pedestrians", refuse, raising=False)

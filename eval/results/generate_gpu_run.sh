@@ -7,5 +7,5 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export PYTHONPATH=/tmp/site:$PWD/src PYTHONUNBUFFERED=1 CHATDYN_DATA=$PWD/.pedclips
 nvidia-smi -L
 timeout ${BENCH_TIMEOUT:-500} python3 eval/bench_generate.py --sizes 1,64,1024 --duration 20 --max-plan 64 --device gpu \
-  --no-e2e --out $OUT > $OUT/bench_generate.log 2>&1
+  --no-e2e --no-video --out $OUT > $OUT/bench_generate.log 2>&1
 echo "bench rc=$?"; grep -v '^Failed' $OUT/bench_generate.log | tail -20

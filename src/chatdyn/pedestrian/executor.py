@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import time
 from dataclasses import dataclass
 from functools import lru_cache, partial
 from pathlib import Path
@@ -27,7 +28,6 @@ import numpy as np
 
 from chatdyn import parallel as par
 from chatdyn.errors import ChatDynError, PlanError
-from chatdyn.pedestrian import features as Fe
 from chatdyn.pedestrian import humanoid as H
 from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv
 from chatdyn.rl import checkpoint, normalize
@@ -220,10 +220,12 @@ def resample_30hz(t: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarr
 
 def track_pedestrians(plans: list[ScenePlan], params=None, key: jax.Array | None = None,
                       weights: str | Path | None = None, devices: int | None = None,
-                      backend: str = "auto") -> list[ScenePlan]:
+                      backend: str = "auto", timings: dict | None = None) -> list[ScenePlan]:
     """Execute every pedestrian of every plan in one batched rollout; returns new plans (inputs
     untouched). The batch is split over `devices` (a count; None = all visible). backend: 'auto'
-    (C MuJoCo on CPU, MJX on accelerators), 'mjx' or 'native'."""
+    (C MuJoCo on CPU, MJX on accelerators), 'mjx' or 'native'. Frames and body arrays are numpy
+    float64 arrays rounded to 0.1 mm (Python lists of ~80 k floats per pedestrian cost more than the
+    GPU rollout for a thousand scenes); `timings` (a dict) gets "rollout" and "unpack" seconds."""
     out = [copy.deepcopy(p) for p in plans]
     jobs = [(pi, a) for pi, p in enumerate(out) for a in p.actors if a.kind == "pedestrian"]
     if not jobs:
@@ -244,12 +246,16 @@ def track_pedestrians(plans: list[ScenePlan], params=None, key: jax.Array | None
         paths.append(xy)
     devs = tuple(par.devices(devices))
     used = backend_for(backend, devs)
+    t0 = time.perf_counter()
     rec = rollout(policy, paths, key, devices, used)
-    r4 = lambda x: np.round(np.asarray(x, np.float64), 4).tolist()  # noqa: E731
+    t1 = time.perf_counter()
+    r4 = lambda x: np.round(np.asarray(x, np.float64), 4)  # noqa: E731
+    w, qx, qy, qz = np.moveaxis(np.asarray(rec["xquat"][:, :, 0], np.float64), -1, 0)
+    headings = np.arctan2(2 * (qx * qy + w * qz), 1 - 2 * (qy * qy + qz * qz))  # Fe.heading, on the host
     for j, (pi, a) in enumerate(jobs):
         m = len(times[j])
         xpos, xquat, qpos, qvel = rec["xpos"][j, :m], rec["xquat"][j, :m], rec["qpos"][j, :m], rec["qvel"][j, :m]
-        heading = np.asarray(Fe.heading(jnp.asarray(xquat[:, 0])))
+        heading = headings[j, :m]
         a.frames = {"t": r4(times[j]), "x": r4(xpos[:, 0, 0]), "y": r4(xpos[:, 0, 1]), "heading": r4(heading),
                     "speed": r4(np.linalg.norm(qvel[:, :2], axis=1))}
         err = float(np.mean(np.linalg.norm(xpos[:, 0, :2] - paths[j], axis=1)))
@@ -257,6 +263,8 @@ def track_pedestrians(plans: list[ScenePlan], params=None, key: jax.Array | None
                    "joints": list(H.JOINT_NAMES), "joint_angles": r4(qpos[:, 7:]),
                    "executor": {"kind": "pedestrian", "fps": FPS, "physics": "mujoco" if used == "native" else "mjx", "fell": bool(rec["fell"][j, :m].any()),
                                 "mean_follow_err": round(err, 4)}}
+    if timings is not None:
+        timings.update(rollout=t1 - t0, unpack=time.perf_counter() - t1)
     return out
 
 

@@ -177,7 +177,8 @@ def _track_vehicles(plans: list[ScenePlan], vehicle_params) -> tuple[list[SceneP
     return out, errors
 
 
-def _track_pedestrians(plans: list[ScenePlan], slots: list[PedestrianSlot], pedestrian_params, key):
+def _track_pedestrians(plans: list[ScenePlan], slots: list[PedestrianSlot], pedestrian_params, key,
+                       timings: dict | None = None):
     """(per plan: {actor id: executed ActorPlan}, notes per plan, reason when not executed or None)."""
     try:
         from ..pedestrian.executor import track_pedestrians
@@ -195,7 +196,7 @@ def _track_pedestrians(plans: list[ScenePlan], slots: list[PedestrianSlot], pede
         inter = [it for it in plan.interactions if isinstance(it, dict) and set(it.get("actors") or []) <= set(ids)]
         subs.append(_sub_plan(plan, actors, inter))
     try:  # track_pedestrians stacks plans in order, actors in order: its rows are our slots
-        done = track_pedestrians(subs, params=pedestrian_params, key=key)
+        done = track_pedestrians(subs, params=pedestrian_params, key=key, timings=timings)
     except ChatDynError as e:
         return None, {}, str(e)
     executed, notes = {}, {}
@@ -297,7 +298,10 @@ def execute_plans(plans: list[ScenePlan], *, device=None, vehicle_params=None, p
                 import jax
 
                 key = jax.random.PRNGKey(int(out[0].seed))
-            executed, ped_notes, reason = _track_pedestrians(live, slots, pedestrian_params, key)
+            ped_times: dict = {}
+            executed, ped_notes, reason = _track_pedestrians(live, slots, pedestrian_params, key, ped_times)
+            if "rollout" in ped_times:  # the physics + policy part of the pedestrian seconds
+                seconds["pedestrian_rollout"] = ped_times["rollout"]
             executed = executed or {}
             for pi, notes in ped_notes.items():
                 out[pi].notes.extend(n for n in notes if n not in out[pi].notes)

@@ -158,17 +158,20 @@ def _plan_dict(scene: ScenePlan) -> dict:
 
 
 def _jsonable(v):
-    """Executor extras may be JAX or numpy arrays or scalars: plain lists and numbers for JSON."""
+    """Executor extras may be JAX or numpy arrays or scalars: numbers, numeric numpy arrays or lists for JSON."""
     if isinstance(v, (str, bytes, list, dict, tuple, int, float, bool)) or v is None:
         return v
     if hasattr(v, "__array__"):
         a = np.asarray(v)
-        return a.item() if a.ndim == 0 else a.tolist()
+        if a.ndim == 0:
+            return a.item()
+        return np.ascontiguousarray(a) if a.dtype.kind in "fiub" else a.tolist()  # orjson writes numeric arrays
     return str(v)
 
 
-def _round(a: np.ndarray, decimals: int) -> list:
-    return np.round(a, decimals).tolist()
+def _round(a, decimals: int) -> np.ndarray:
+    """Rounded float64 array; orjson writes numpy arrays directly (lists of Python floats are slow)."""
+    return np.ascontiguousarray(np.round(np.asarray(a, np.float64), decimals))
 
 
 def scene_dict(scene: ScenePlan) -> dict:

@@ -92,7 +92,7 @@ def scene_view_data(scene: dict) -> dict:
             bp = np.asarray(a["body_pos"], np.float64)
             entry["bodies"] = a.get("bodies")
             entry["body_parents"] = a.get("body_parents")
-            entry["body_pos"] = np.round(bp.reshape(-1), 3).tolist()
+            entry["body_pos"] = np.ascontiguousarray(np.round(bp.reshape(-1), 3))
             entry["n_bodies"] = int(bp.shape[1]) if bp.ndim == 3 else 0
         actors.append(entry)
     return {"instruction": scene.get("instruction", ""), "map": scene.get("map", ""), "fps": scene.get("fps", 10.0),
@@ -102,7 +102,7 @@ def scene_view_data(scene: dict) -> dict:
 
 def _script_json(obj) -> str:
     # "<" only appears inside JSON strings, so escaping it keeps "</script>" from closing the tag.
-    return orjson.dumps(obj).decode().replace("<", "\\u003c")
+    return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY).decode().replace("<", "\\u003c")
 
 
 def viewer_html(scene: dict, map_dict: dict | None = None) -> str:
