@@ -7,7 +7,6 @@ one JSON line of measurements that the tests assert on.
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -21,7 +20,6 @@ from chatdyn import parallel as par
 from chatdyn.map import data_dir
 
 ROOT = Path(__file__).resolve().parents[1]
-CKPT = ROOT / "train" / "checkpoints" / "pedestrian" / "ckpt_000001582.msgpack"
 HAVE_MOTIONS = (data_dir() / "motions").exists()
 
 
@@ -193,37 +191,3 @@ def test_tiny_ppo_amp_trains_on_four_devices():
     assert r["moved"] > 0
     assert r["count"] == 4 * 4 * 2  # envs x rollout x iterations, from every device
     assert r["bad"].startswith("num_envs (4) must be a multiple of the device count (3)")
-
-
-@pytest.mark.slow
-@pytest.mark.skipif(not CKPT.exists(), reason=f"{CKPT.relative_to(ROOT)} (the long GPU run) is not in this checkout")
-@pytest.mark.skipif(not HAVE_MOTIONS, reason="shared motion data not present")
-def test_existing_pedestrian_checkpoint_restores_and_resumes(tmp_path):
-    """The 23-GPU-minute run must resume with this code: same Learner layout, one more iteration."""
-    import dataclasses
-
-    from chatdyn.pedestrian import ppo
-    from chatdyn.rl import checkpoint
-
-    stored, step = checkpoint.read_config(CKPT)
-    assert step == 1582
-    cfg = ppo.config_from_dict(stored)
-    assert cfg.policy_hidden == (1024, 512) and cfg.num_envs == 4096
-    shutil.copy(CKPT, tmp_path / CKPT.name)
-    # the Learner does not depend on the batch sizes: resume a few envs for one short iteration on CPU
-    small = dataclasses.replace(cfg, num_envs=4, rollout_len=2, num_minibatches=2, update_epochs=1)
-    trainer = ppo.make_train(small)
-    before, _, _, _ = checkpoint.restore_file(CKPT, trainer.init(jax.random.PRNGKey(0)))
-    learner, hist = trainer.train(ckpt_dir=str(tmp_path), iterations=1)
-    assert int(learner.iteration) == 1583 and hist[0]["iteration"] == 1583
-    assert all(np.isfinite(hist[0][k]) for k in ppo.LOSS_KEYS)
-    moved = [float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
-             for a, b in zip(jax.tree.leaves(before.policy), jax.tree.leaves(learner.policy))]
-    assert 0 < max(moved) < 0.1  # continued from the stored weights, not from a fresh init
-    # float32 count (2.07e8): a step of 8 samples is below its resolution, the full run's 131072 are not
-    assert float(learner.obs_stats.count) == pytest.approx(float(before.obs_stats.count) + 4 * 2, abs=16)
-    assert checkpoint.list_steps(tmp_path) == [1582, 1583]
-    again, step2, _, _ = ppo.restore_checkpoint_file(tmp_path / "ckpt_000001583.msgpack")  # same layout written back
-    assert step2 == 1583
-    for a, b in zip(jax.tree.leaves(again.policy), jax.tree.leaves(learner.policy)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

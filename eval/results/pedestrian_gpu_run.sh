@@ -2,6 +2,7 @@
 #   bash eval/results/pedestrian_gpu_run.sh 3.4          # from scratch, 3.4 min of training
 #   RESUME=1 bash eval/results/pedestrian_gpu_run.sh 8   # continue from train/checkpoints/pedestrian (git-ignored:
 #                                                        # also carry train/checkpoints)
+#   TRAIN_ARGS="--task-warmup 150" ...  # extra train_pedestrian.py options
 #   EVAL=1 BENCH=1 ...   # then evaluate the export on the GPU (~1 min) and bench the env (~2 min): budget for them
 # Brings back $OUT/ckpt/ckpt_*.msgpack (~10 MB, copy it to train/checkpoints/pedestrian/), the export
 # $OUT/policy.msgpack (~3 MB) and the learning curve $OUT/pedestrian_train_log.jsonl.
@@ -13,7 +14,7 @@ nvidia-smi -L
 mkdir -p $OUT/ckpt
 if [ "${RESUME:-0}" = 1 ]; then cp train/checkpoints/pedestrian/ckpt_*.msgpack $OUT/ckpt/ || exit 1; FS=; else FS=--from-scratch; fi
 timeout $(python3 -c "print(int($MIN * 60 + 60))") python3 train/train_pedestrian.py --config full --ckpt $OUT/ckpt --keep 1 \
-  --minutes $MIN $FS --log $OUT/pedestrian_train_log.jsonl --export $OUT/policy.msgpack > $OUT/train_stdout.log 2>&1
+  --minutes $MIN $FS ${TRAIN_ARGS:-} --log $OUT/pedestrian_train_log.jsonl --export $OUT/policy.msgpack > $OUT/train_stdout.log 2>&1
 echo "train rc=$?"
 grep -v '^{' $OUT/train_stdout.log | tail -8
 head -c 600 $OUT/pedestrian_train_log.jsonl; echo; tail -n 1 $OUT/pedestrian_train_log.jsonl
