@@ -12,6 +12,12 @@ a GPU call as one file (train/checkpoints/ is git-ignored: carry it to resume). 
 export to src/chatdyn/pedestrian/weights/policy.msgpack and record its command and eval/pedestrian_eval.py
 figures in policy.json beside it (marked interim while it misses the targets).
 
+Hierarchical control (chatdyn/pedestrian/latent.py), two runs:
+
+    python train/train_pedestrian.py --config full --hierarchy skill --ckpt CK_LOW --minutes 8 --export low.msgpack
+    python train/train_pedestrian.py --config full --hierarchy high --low-level low.msgpack --ckpt CK_HIGH \
+        --minutes 8 --export policy.msgpack      # the export carries its low level: the executor runs it as is
+
 --devices N trains data parallel on the first N visible devices (default: all): each device steps
 num_envs / N envs; checkpoints look the same for any N, so a run may resume on another device
 count. --distributed (or CHATDYN_DISTRIBUTED=1) joins a multi-host run first (jax.distributed).
@@ -37,6 +43,11 @@ def main(argv=None) -> int:
     ap.add_argument("--no-amp", action="store_true", help="baseline: PPO on the task reward only")
     ap.add_argument("--task-warmup", type=int, default=None,
                     help="style first: ramp the task reward weight in over this many iterations (from iteration 0)")
+    ap.add_argument("--hierarchy", choices=["direct", "skill", "high"], default="direct",
+                    help="direct: PD targets from the task policy (plain AMP); skill: pretrain the low-level latent "
+                         "skill controller; high: a task policy over the latents of --low-level")
+    ap.add_argument("--low-level", type=Path, default=None, help="--hierarchy high: the skill run's --export file")
+    ap.add_argument("--latent-dim", type=int, default=None, help="skill latent size (default 32)")
     ap.add_argument("--log", type=Path, default=None, help="append one JSON line per iteration")
     ap.add_argument("--export", type=Path, default=None, help="write the policy weights (msgpack) at the end")
     ap.add_argument("--keep", type=int, default=2, help="checkpoints kept in --ckpt")
@@ -69,11 +80,17 @@ def main(argv=None) -> int:
         cfg = dataclasses.replace(cfg, use_amp=False)
     if args.task_warmup is not None:
         cfg = dataclasses.replace(cfg, task_warmup=args.task_warmup)
+    if args.hierarchy == "high" and args.low_level is None:
+        ap.error("--hierarchy high needs --low-level (the weight file a --hierarchy skill run exported)")
+    cfg = dataclasses.replace(cfg, hierarchy=args.hierarchy, low_level=str(args.low_level or ""),
+                              **({"latent_dim": args.latent_dim} if args.latent_dim else {}))
     t0 = time.time()
     try:
         trainer = ppo.make_train(cfg, devices=devices)
     except par.DeviceCountError as e:
         ap.error(f"--devices {len(devices)}: {e}")
+    except ChatDynError as e:
+        ap.error(str(e))
     if args.log:
         args.log.parent.mkdir(parents=True, exist_ok=True)
     logf = open(args.log, "a") if args.log else None
@@ -87,14 +104,19 @@ def main(argv=None) -> int:
 
     resumed = checkpoint.latest_step(args.ckpt)
     print(f"config {args.config}: {cfg.num_envs} envs x {cfg.rollout_len} steps, policy {cfg.policy_hidden}, "
-          f"value {cfg.value_hidden}, disc {cfg.disc_hidden}; {len(devices)} device(s); "
+          f"value {cfg.value_hidden}, disc {cfg.disc_hidden}, hierarchy {cfg.hierarchy}; {len(devices)} device(s); "
           + (f"resuming from iteration {resumed}" if resumed is not None else "from scratch"), flush=True)
     learner, history = trainer.train(jax.random.PRNGKey(cfg.seed), ckpt_dir=str(args.ckpt), minutes=args.minutes,
                                      iterations=args.iterations, log=log, keep=args.keep)
     print(f"done: iteration {int(learner.iteration)} after {time.time() - t0:.0f} s on {jax.devices()[0]}", flush=True)
     if args.export and jax.process_index() == 0:
-        checkpoint.save_params(args.export, {"policy": learner.policy, "obs_stats": {"count": learner.obs_stats.count, "mean": learner.obs_stats.mean,
-                                                          "m2": learner.obs_stats.m2}},
+        from chatdyn.pedestrian import latent
+
+        s = learner.obs_stats
+        payload = {"policy": learner.policy, "obs_stats": {"count": s.count, "mean": s.mean, "m2": s.m2}}
+        if cfg.hierarchy == "high":  # self-contained: the executor needs the frozen low level too
+            payload["low"] = latent.low_level_payload(trainer.env.low)
+        checkpoint.save_params(args.export, payload,
                                meta={"command": " ".join(sys.argv), "iteration": int(learner.iteration),
                                      "config": dataclasses.asdict(cfg), "device": str(jax.devices()[0]),
                                      "devices": len(devices)})

@@ -3,6 +3,11 @@
 #   RESUME=1 bash eval/results/pedestrian_gpu_run.sh 8   # continue from train/checkpoints/pedestrian (git-ignored:
 #                                                        # also carry train/checkpoints)
 #   TRAIN_ARGS="--task-warmup 150" ...  # extra train_pedestrian.py options
+#   Hierarchical control (two stages; copy each stage's $OUT/ckpt to its own train/checkpoints/ folder):
+#   TRAIN_ARGS="--hierarchy skill" bash eval/results/pedestrian_gpu_run.sh 8                  # low level
+#   RESUME=1 CKPT_SRC=train/checkpoints/pedestrian_low TRAIN_ARGS="--hierarchy skill" ... 8    # continue it
+#   TRAIN_ARGS="--hierarchy high --low-level train/checkpoints/pedestrian_low/low.msgpack" EVAL=1 ... 8
+#   Baselines: TRAIN_ARGS="--no-amp" (PPO without AMP); no TRAIN_ARGS = plain AMP with direct PD targets.
 #   EVAL=1 BENCH=1 ...   # then evaluate the export on the GPU (~1 min) and bench the env (~2 min): budget for them
 # Brings back $OUT/ckpt/ckpt_*.msgpack (~10 MB, copy it to train/checkpoints/pedestrian/), the export
 # $OUT/policy.msgpack (~3 MB) and the learning curve $OUT/pedestrian_train_log.jsonl.
@@ -12,7 +17,8 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export PYTHONPATH=/tmp/site:$PWD/src PYTHONUNBUFFERED=1 CHATDYN_DATA=$PWD/.pedclips
 nvidia-smi -L
 mkdir -p $OUT/ckpt
-if [ "${RESUME:-0}" = 1 ]; then cp train/checkpoints/pedestrian/ckpt_*.msgpack $OUT/ckpt/ || exit 1; FS=; else FS=--from-scratch; fi
+CKPT_SRC=${CKPT_SRC:-train/checkpoints/pedestrian}
+if [ "${RESUME:-0}" = 1 ]; then cp $CKPT_SRC/ckpt_*.msgpack $OUT/ckpt/ || exit 1; FS=; else FS=--from-scratch; fi
 timeout $(python3 -c "print(int($MIN * 60 + 60))") python3 train/train_pedestrian.py --config full --ckpt $OUT/ckpt --keep 1 \
   --minutes $MIN $FS ${TRAIN_ARGS:-} --log $OUT/pedestrian_train_log.jsonl --export $OUT/policy.msgpack > $OUT/train_stdout.log 2>&1
 echo "train rc=$?"

@@ -16,8 +16,9 @@ from chatdyn.pedestrian.motion.library import MotionLibrary
 from chatdyn.rl.networks import make_mlp
 
 
-def make_discriminator(hidden=(1024, 512)):
-    return make_mlp(hidden, 1, act="relu", out_scale=1.0)
+def make_discriminator(hidden=(1024, 512), outputs: int = 1):
+    """Output 0 is the discriminator logit; outputs 1.. (skill pretraining) the encoder's latent."""
+    return make_mlp(hidden, outputs, act="relu", out_scale=1.0)
 
 
 def expert_features(library: MotionLibrary) -> np.ndarray:
@@ -59,8 +60,26 @@ def disc_loss(disc, params, expert: jnp.ndarray, policy: jnp.ndarray, grad_penal
     gp = jnp.mean(jnp.sum(grad**2, axis=-1))
     # keep the last layer small so the least-squares targets do not saturate the reward
     kernels = [v for k, v in jax.tree_util.tree_leaves_with_path(params) if "kernel" in jax.tree_util.keystr(k)]
-    last = kernels[-1]
+    last = kernels[-1][..., :1]  # the logit column (an encoder head beside it is not a logit)
     wd = sum(jnp.sum(k**2) for k in kernels)
     loss = ls + 0.5 * grad_penalty * gp + logit_reg * jnp.sum(last**2) + weight_decay * wd
     return loss, {"disc_loss": ls, "disc_gp": gp, "d_expert": jnp.mean(d_exp),
                   "d_policy": jnp.sum(w * d_pol) / jnp.maximum(jnp.sum(w), 1.0)}
+
+
+def _encoded(disc, params, x: jnp.ndarray) -> jnp.ndarray:
+    """The encoder head's unit latent for windows x (skill pretraining: outputs 1.. of the disc net)."""
+    from chatdyn.pedestrian.latent import unit
+
+    return unit(disc.apply(params, x)[..., 1:])
+
+
+def encoder_reward(disc, params, x: jnp.ndarray, z: jnp.ndarray) -> jnp.ndarray:
+    """ASE's skill reward: how well the window x reveals the latent z that produced it, max(0, z . q(x))."""
+    return jnp.maximum(0.0, jnp.sum(z * _encoded(disc, params, x), axis=-1))
+
+
+def encoder_loss(disc, params, x: jnp.ndarray, z: jnp.ndarray, weight: jnp.ndarray) -> jnp.ndarray:
+    """Negative mean cosine between the encoded windows and their latents (von Mises-Fisher log-likelihood)."""
+    cos = jnp.sum(z * _encoded(disc, params, x), axis=-1)
+    return -jnp.sum(weight * cos) / jnp.maximum(jnp.sum(weight), 1.0)

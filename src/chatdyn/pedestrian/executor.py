@@ -47,10 +47,38 @@ class Policy:
     obs_stats: normalize.RunningStats
     env_config: EnvConfig = EnvConfig()
     meta: dict = dataclasses.field(default_factory=dict, compare=False)
+    low: Any = None  # a latent.LowLevel when this is a high-level policy over a skill space
 
     @property
     def hidden(self) -> tuple[int, ...]:
         return hidden_sizes(self.params["mlp"])
+
+    @property
+    def low_key(self) -> tuple | None:
+        """The low level's static shape (hidden widths, latent size, joints), or None for direct PD control."""
+        return None if self.low is None else (self.low.hidden, self.low.latent_dim, self.low.action_size)
+
+    def tree(self) -> dict:
+        """The parameters a compiled rollout takes: the MLP, and the frozen low level when there is one."""
+        if self.low is None:
+            return self.params
+        return dict(self.params, low={"params": self.low.params, "stats": self.low.obs_stats})
+
+
+def make_actor(hidden: tuple[int, ...], action_size: int, low_key: tuple | None):
+    """act(tree, stats, obs) -> PD actions: the policy mean, or the low level's action for its latent."""
+    from chatdyn.pedestrian.latent import compose_action
+
+    net = make_mlp(hidden, action_size if low_key is None else low_key[1], act="relu", out_scale=0.01)
+    low_net = None if low_key is None else make_mlp(low_key[0], low_key[2], act="relu", out_scale=0.01)
+
+    def act(tree, stats, obs):
+        a = net.apply(tree["mlp"], normalize.normalize(stats, obs))
+        if low_net is not None:
+            a = compose_action(low_net, tree["low"]["params"], tree["low"]["stats"], obs, a)
+        return a
+
+    return act
 
 
 def hidden_sizes(mlp_params) -> tuple[int, ...]:
@@ -82,16 +110,38 @@ def load_policy(path: str | Path) -> Policy:
         payload = flax.serialization.msgpack_restore(path.read_bytes())
     except Exception as e:
         raise ChatDynError(f"{path}: not a msgpack policy file ({type(e).__name__})") from None
+    from chatdyn.pedestrian import latent
+
     if "state" in payload:  # a training checkpoint: rebuild the trainer's state layout from its config
         from chatdyn.pedestrian import ppo
 
         learner, step, cfg, _ = ppo.restore_checkpoint_file(path)
-        return Policy(learner.policy, learner.obs_stats, _env_config_from(cfg), {"config": cfg, "iteration": step})
+        _refuse_skill(path, cfg)
+        low = latent.load_low_level(cfg["low_level"]) if cfg.get("hierarchy") == "high" else None
+        return Policy(learner.policy, learner.obs_stats, _env_config_from(cfg), {"config": cfg, "iteration": step},
+                      low)
     raw, meta = checkpoint.load_params(path)
     if "policy" not in raw or "obs_stats" not in raw:
         raise ChatDynError(f"{path}: expected 'policy' and 'obs_stats' in the weight file")
+    cfg = meta.get("config", {}) or {}
+    _refuse_skill(path, cfg)
     params = jax.tree_util.tree_map(jnp.asarray, raw["policy"])
-    return Policy(params, _stats_from(raw["obs_stats"]), _env_config_from(meta.get("config", {})), meta)
+    low = None
+    if cfg.get("hierarchy") == "high":
+        if "low" not in raw:
+            raise ChatDynError(f"{path}: a high-level policy without its low level ('low' is missing)")
+        lp = jax.tree_util.tree_map(jnp.asarray, raw["low"]["policy"])
+        first = lp["mlp"]["params"]
+        names = sorted(first, key=lambda n: int(n.split("_")[-1]))
+        low = latent.LowLevel(lp, _stats_from(raw["low"]["obs_stats"]), hidden_sizes(lp["mlp"]),
+                              int(cfg.get("latent_dim", 32)), int(first[names[-1]]["kernel"].shape[1]))
+    return Policy(params, _stats_from(raw["obs_stats"]), _env_config_from(cfg), meta, low)
+
+
+def _refuse_skill(path, cfg: dict) -> None:
+    if isinstance(cfg, dict) and cfg.get("hierarchy") == "skill":
+        raise ChatDynError(f"{path}: a low-level skill controller (it needs a latent, not a path); train a "
+                           "--hierarchy high policy on it and run that")
 
 
 def as_policy(params, env_config: EnvConfig | None = None) -> Policy:
@@ -128,9 +178,10 @@ def _env(env_config: EnvConfig, n_frames: int) -> PedestrianEnv:
 
 
 @lru_cache(maxsize=8)
-def _rollout_fn(env_config: EnvConfig, hidden: tuple[int, ...], n_frames: int, devices: tuple = ()):
+def _rollout_fn(env_config: EnvConfig, hidden: tuple[int, ...], n_frames: int, devices: tuple = (),
+                low_key: tuple | None = None):
     env = _env(env_config, n_frames)
-    net = make_mlp(hidden, env.action_size, act="relu", out_scale=0.01)
+    act = make_actor(hidden, env.action_size, low_key)
     mesh = par.make_mesh(list(devices) or par.devices(1))
     rep, rows = par.sharding(mesh, par.P()), par.sharding(mesh, par.P(par.DATA))
 
@@ -146,8 +197,7 @@ def _rollout_fn(env_config: EnvConfig, hidden: tuple[int, ...], n_frames: int, d
                     "fell": s.metrics["fell"] > 0}
 
         def one(s, _):
-            a = net.apply(params["mlp"], normalize.normalize(stats, s.obs))
-            s = jax.vmap(env.step)(s, a)
+            s = jax.vmap(env.step)(s, act(params, stats, s.obs))
             return s, record(s)
 
         _, rec = jax.lax.scan(one, s0, None, length=n_frames - 1)
@@ -164,9 +214,12 @@ def _check_policy(policy: Policy, env) -> None:
     first = policy.params["mlp"]["params"]
     names = sorted(first, key=lambda n: int(n.split("_")[-1]))
     n_in, n_out = int(first[names[0]]["kernel"].shape[0]), int(first[names[-1]]["kernel"].shape[1])
-    if n_in != env.obs_size or n_out != env.action_size:
+    want_out = env.action_size if policy.low is None else policy.low.latent_dim
+    if n_in != env.obs_size or n_out != want_out:
         raise ChatDynError(f"pedestrian policy maps {n_in} -> {n_out}, the env needs {env.obs_size} -> "
-                           f"{env.action_size} (trained with another EnvConfig?)")
+                           f"{want_out} (trained with another EnvConfig?)")
+    if policy.low is not None and policy.low.action_size != env.action_size:
+        raise ChatDynError(f"pedestrian low level acts on {policy.low.action_size} joints, the env has {env.action_size}")
 
 
 BACKENDS = ("auto", "mjx", "native")
@@ -200,13 +253,13 @@ def rollout(policy: Policy, paths: list[np.ndarray], key: jax.Array, devices: in
         L = native_env(rollout_env_config(policy.env_config, n_frames)).path_len
         padded = np.stack([np.concatenate([p, np.repeat(p[-1:], L - p.shape[0], 0)]) for p in paths])
         return rollout_native(policy, padded, n_frames, key)
-    env, run = _rollout_fn(policy.env_config, policy.hidden, n_frames, devs)
+    env, run = _rollout_fn(policy.env_config, policy.hidden, n_frames, devs, policy.low_key)
     _check_policy(policy, env)
     n = par.padded_size(max(MIN_BATCH, 1 << (len(paths) - 1).bit_length()), len(devs))
     padded = [np.concatenate([p, np.repeat(p[-1:], env.path_len - p.shape[0], 0)]) for p in paths]
     padded += [padded[0]] * (n - len(paths))
     mesh = par.make_mesh(list(devs))
-    out = run(*par.replicate((policy.params, policy.obs_stats), mesh),
+    out = run(*par.replicate((policy.tree(), policy.obs_stats), mesh),
               *par.shard((np.stack(padded), np.asarray(jax.random.split(key, n))), mesh))
     return {k: np.asarray(v)[: len(paths)] for k, v in par.to_host(out).items()}
 

@@ -36,8 +36,6 @@ from chatdyn.errors import ChatDynError, PlanError
 from chatdyn.pedestrian import features as Fe
 from chatdyn.pedestrian import humanoid as H
 from chatdyn.pedestrian.env import EnvConfig, body_velocities
-from chatdyn.rl import normalize
-from chatdyn.rl.networks import make_mlp
 
 _BAD_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
                  mujoco.mjtWarning.mjWARN_BADQACC)
@@ -157,10 +155,13 @@ def start_states(env: NativeEnv, paths: np.ndarray, keys: jax.Array) -> tuple[np
 
 # -- observation + policy ---------------------------------------------------------------------------
 @lru_cache(maxsize=8)
-def _act_fn(hidden: tuple[int, ...], action_size: int, traj_points: int, traj_stride: int, task_size: int):
+def _act_fn(hidden: tuple[int, ...], action_size: int, traj_points: int, traj_stride: int, task_size: int,
+            low_key: tuple | None = None):
     """jit(params, stats, xpos, xquat, cvel, root_com, paths, t) -> policy mean actions (B, nu): the env's
     _observe on the MjData arrays (world body included, as in mjx.Data), normalised, through the MLP."""
-    net = make_mlp(hidden, action_size, act="relu", out_scale=0.01)
+    from chatdyn.pedestrian.executor import make_actor
+
+    actor = make_actor(hidden, action_size, low_key)
 
     def observe(xpos, xquat, cvel, root_com, path, t):
         # subtree_com row 1 is all body_velocities reads; the namespace stands in for mjx.Data
@@ -174,7 +175,7 @@ def _act_fn(hidden: tuple[int, ...], action_size: int, traj_points: int, traj_st
     @jax.jit
     def act(params, stats, xpos, xquat, cvel, root_com, paths, t):
         obs = jax.vmap(observe, in_axes=(0, 0, 0, 0, 0, None))(xpos, xquat, cvel, root_com, paths, t)
-        return net.apply(params["mlp"], normalize.normalize(stats, obs)), obs
+        return actor(params, stats, obs), obs
 
     return act
 
@@ -252,7 +253,8 @@ def _rollout(policy, paths, n_frames: int, key) -> tuple[dict, np.ndarray]:
 
     # batch padded to a power of two so a scene of 3 and one of 4 share the compiled policy call
     b = 1 << (n - 1).bit_length()
-    act = _act_fn(policy.hidden, env.action_size, cfg.traj_points, cfg.traj_stride, cfg.task_slots + cfg.task_kinds)
+    act = _act_fn(policy.hidden, env.action_size, cfg.traj_points, cfg.traj_stride, cfg.task_slots + cfg.task_kinds,
+                  policy.low_key)
     path_dev = jnp.asarray(np.concatenate([paths, np.repeat(paths[:1], b - n, 0)]))
     nb = m.nbody
     xpos, xquat = np.zeros((b, nb, 3), np.float32), np.zeros((b, nb, 4), np.float32)
@@ -276,7 +278,7 @@ def _rollout(policy, paths, n_frames: int, key) -> tuple[dict, np.ndarray]:
     for t in range(n_frames - 1):
         for i, d in enumerate(datas + [datas[0]] * (b - n)):
             xpos[i], xquat[i], cvel[i], com[i] = d.xpos, d.xquat, d.cvel, d.subtree_com[1]
-        a, _ = act(policy.params, policy.obs_stats, xpos, xquat, cvel, com, path_dev, np.int32(t))
+        a, _ = act(policy.tree(), policy.obs_stats, xpos, xquat, cvel, com, path_dev, np.int32(t))
         target = env.act_mid + env.act_half * scale * np.clip(np.asarray(a)[:n], -1.0, 1.0)
         for i, d in enumerate(datas):
             blown[i, t + 1] = control_step(env, d, backups[i], target[i])

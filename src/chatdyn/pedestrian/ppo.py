@@ -2,7 +2,8 @@
 
 `make_train(config)` returns a Trainer; `trainer.train(key, ckpt_dir=..., minutes=...)` runs
 iterations, checkpointing every `checkpoint_every` and resuming from the newest checkpoint.
-Reward: R = w_task * exp(-2 |p_hat - p|) + w_amp * AMP style reward.
+Reward: R = w_task * exp(-2 |p_hat - p|) + w_amp * AMP style reward (+ w_enc * the skill encoder's
+reward when pretraining a low-level controller; see latent.py and `TrainConfig.hierarchy`).
 
 Checkpoints keep everything a resume needs (parameters, Adam moments, observation statistics,
 PRNG key, iteration) with the moments stored as bfloat16: with the "full" sizes (policy 1024-512 as
@@ -74,6 +75,14 @@ class TrainConfig:
     task_warmup: int = 0
     w_amp: float = 0.5
     use_amp: bool = True
+    # hierarchical control (latent.py): "direct" = PD targets from the task policy (plain AMP);
+    # "skill" = pretrain a low-level controller on a latent skill space (style + encoder reward);
+    # "high" = a task policy that outputs latents for the frozen low level in `low_level` (a file)
+    hierarchy: str = "direct"
+    latent_dim: int = 32
+    z_steps: tuple[int, int] = (30, 150)  # control steps a skill latent is held (1-5 s)
+    w_enc: float = 0.5
+    low_level: str = ""
     checkpoint_every: int = 50
     seed: int = 0
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -187,9 +196,11 @@ class Trainer:
 
 
 def _nets(cfg: TrainConfig, action_size: int):
-    policy_net = make_mlp(cfg.policy_hidden, action_size, act="relu", out_scale=0.01)
+    # a high level's raw latent is normalised onto the sphere: a near-zero initial mean would leave its
+    # direction to the exploration noise (a new skill every step); a unit-scale head keeps it smooth in obs
+    policy_net = make_mlp(cfg.policy_hidden, action_size, act="relu", out_scale=1.0 if cfg.hierarchy == "high" else 0.01)
     value_net = make_mlp(cfg.value_hidden, 1, act="relu")
-    disc_net = amp.make_discriminator(cfg.disc_hidden)
+    disc_net = amp.make_discriminator(cfg.disc_hidden, disc_outputs(cfg))
     clip = optax.clip_by_global_norm(cfg.max_grad_norm)
     tx_p = optax.chain(clip, optax.adam(cfg.learning_rate))
     tx_v = optax.chain(clip, optax.adam(cfg.learning_rate * 5))
@@ -201,6 +212,41 @@ def obs_size_of(env_cfg: EnvConfig) -> int:
     from chatdyn.pedestrian import features as Fe
 
     return Fe.PROPRIO_SIZE + 2 * env_cfg.traj_points + env_cfg.task_slots + env_cfg.task_kinds
+
+
+def sizes_of(cfg: TrainConfig) -> tuple[int, int]:
+    """(observation, action) widths of the policy a config trains."""
+    from chatdyn.pedestrian import features as Fe
+    from chatdyn.pedestrian import humanoid as H
+
+    if cfg.hierarchy == "skill":
+        return Fe.PROPRIO_SIZE + cfg.latent_dim, H.NUM_JOINTS
+    if cfg.hierarchy == "high":
+        return obs_size_of(cfg.env), cfg.latent_dim
+    return obs_size_of(cfg.env), H.NUM_JOINTS
+
+
+def disc_outputs(cfg: TrainConfig) -> int:
+    """The discriminator's heads: its logit, plus the skill encoder's latent when pretraining skills."""
+    return 1 + (cfg.latent_dim if cfg.hierarchy == "skill" else 0)
+
+
+def make_env_for(cfg: TrainConfig):
+    """The env a config trains on: the trajectory env, or its skill / high-level wrapper."""
+    from chatdyn.pedestrian import latent
+
+    if cfg.hierarchy not in latent.HIERARCHIES:
+        raise ChatDynError(f"hierarchy {cfg.hierarchy!r}: expected one of {', '.join(latent.HIERARCHIES)}")
+    if cfg.hierarchy == "skill":
+        return latent.SkillEnv(make_env(latent.skill_base_config(cfg.env)), cfg.latent_dim, cfg.z_steps)
+    if cfg.hierarchy == "high":
+        if not cfg.low_level:
+            raise ChatDynError("hierarchy 'high' needs low_level: the weight file of a --hierarchy skill run")
+        low = latent.load_low_level(cfg.low_level)
+        if low.latent_dim != cfg.latent_dim:
+            raise ChatDynError(f"{cfg.low_level}: latent_dim {low.latent_dim}, the config says {cfg.latent_dim}")
+        return latent.HighLevelEnv(make_env(cfg.env), low)
+    return make_env(cfg.env)
 
 
 def init_learner(cfg: TrainConfig, key: jax.Array, obs_size: int, action_size: int, disc_in: int) -> Learner:
@@ -226,12 +272,10 @@ def config_from_dict(d: dict) -> TrainConfig:
 def restore_checkpoint_file(path) -> tuple[Learner, int, dict, dict]:
     """(learner, step, config dict, extra) of one checkpoint file, its layout rebuilt from its own config."""
     from chatdyn.pedestrian import features as Fe
-    from chatdyn.pedestrian import humanoid as H
 
     cfg_dict, _ = checkpoint.read_config(path)
     cfg = config_from_dict(cfg_dict)
-    template = init_learner(cfg, jax.random.PRNGKey(0), obs_size_of(cfg.env), H.NUM_JOINTS,
-                            cfg.amp_window * Fe.AMP_FEATURE_SIZE)
+    template = init_learner(cfg, jax.random.PRNGKey(0), *sizes_of(cfg), cfg.amp_window * Fe.AMP_FEATURE_SIZE)
     learner, step, config, extra = checkpoint.restore_file(path, template)
     return jax.tree_util.tree_map(jnp.asarray, learner), step, config, extra
 
@@ -250,7 +294,8 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
     if (B * T) % n_mb:
         raise par.DeviceCountError(f"num_envs / devices * rollout_len ({B} * {T}) must divide into {n_mb} "
                                    f"minibatches; use fewer devices or more envs")
-    env = env if env is not None else make_env(cfg.env)
+    env = env if env is not None else make_env_for(cfg)
+    skill = cfg.hierarchy == "skill"
     mb = B * T // n_mb  # this device's share of a minibatch
     expert = amp.expert_features(_library_of(env))
     feat_mean = jnp.asarray(expert.mean(0))
@@ -304,6 +349,8 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
                   "trunc": jnp.where(valid, s2.info["truncation"], 0.0), "amp": zero(h2.reshape(nb, -1)),
                   "valid": valid.astype(jnp.float32), "deviation": zero(s2.metrics["deviation"]),
                   "fell": zero(s2.metrics["fell"]), "blown_up": s2.metrics["blown_up"]}
+            if skill:  # the latent that chose this action (the window it produced is scored against it)
+                tr["z"] = s.info["z"]
             done = (s2.done > 0) | ~valid
             pick = lambda new, fresh: jnp.where(done.reshape((-1,) + (1,) * (new.ndim - 1)), fresh, new)  # noqa: E731
             s3 = jax.tree_util.tree_map(pick, s2, pool)
@@ -357,9 +404,14 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
         r_style = r_style * traj["valid"]
         w_task, w_amp = reward_weights(cfg, learner.iteration)
         reward = w_task * traj["r_task"] + (w_amp * r_style if cfg.use_amp else 0.0)
+        r_enc = jnp.zeros_like(r_style)
+        if skill:
+            r_enc = amp.encoder_reward(disc_net, learner.disc, traj["amp"], traj["z"]) * traj["valid"]
+            reward = reward + cfg.w_enc * r_enc
         adv, ret = gae(traj, reward)
         adv, ret = adv * traj["valid"], ret * traj["valid"]
-        flat = {k: traj[k].reshape((B * T,) + traj[k].shape[2:]) for k in ("obs", "action", "logp", "amp", "valid")}
+        keys = ("obs", "action", "logp", "amp", "valid") + (("z",) if skill else ())
+        flat = {k: traj[k].reshape((B * T,) + traj[k].shape[2:]) for k in keys}
         flat["adv"], flat["ret"] = adv.reshape(-1), ret.reshape(-1)
 
         def epoch(carry, k):
@@ -376,10 +428,15 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
                 if cfg.use_amp:
                     e_idx = jax.random.choice(kk, starts, (mb,))
                     e_win = amp.windows(expert_norm, e_idx, W)
-                    (_, dm), gd = jax.value_and_grad(
-                        lambda dp: amp.disc_loss(disc_net, dp, e_win, batch["amp"], cfg.disc_grad_penalty,
-                                                 policy_weight=batch["valid"]),
-                        has_aux=True)(l.disc)
+                    def d_loss(dp):
+                        loss, m = amp.disc_loss(disc_net, dp, e_win, batch["amp"], cfg.disc_grad_penalty,
+                                                policy_weight=batch["valid"])
+                        if skill:
+                            el = amp.encoder_loss(disc_net, dp, batch["amp"], batch["z"], batch["valid"])
+                            loss, m = loss + el, dict(m, enc_loss=el)
+                        return loss, m
+
+                    (_, dm), gd = jax.value_and_grad(d_loss, has_aux=True)(l.disc)
                     dm, gd = par.pmean((dm, gd))
                     ud, od = tx_d.update(gd, l.opt_disc, l.disc)
                     l = dataclasses.replace(l, disc=optax.apply_updates(l.disc, ud), opt_disc=od)
@@ -395,7 +452,8 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
         learner = dataclasses.replace(learner, obs_stats=stats, iteration=learner.iteration + 1)
         metrics = {k: jnp.mean(v) for k, v in pm.items()}
         means = par.pmean({"reward": jnp.mean(reward), "task_reward": jnp.mean(traj["r_task"]),
-                           "style_reward": jnp.mean(r_style), "deviation": jnp.mean(traj["deviation"])})
+                           "style_reward": jnp.mean(r_style), "deviation": jnp.mean(traj["deviation"]),
+                           "enc_reward": jnp.mean(r_enc)})
         sums = par.psum({"fell": jnp.sum(traj["fell"]), "episodes_ended": jnp.sum(traj["done"]),
                          "nonfinite": jnp.sum(1.0 - traj["valid"]), "blown_up": jnp.sum(traj["blown_up"])})
         ended = jnp.maximum(sums["episodes_ended"], 1.0)

@@ -1,0 +1,168 @@
+"""Hierarchical control through a pretrained latent skill space (in the manner of ASE).
+
+Two stages, both trained by the PPO + AMP trainer (ppo.py, `TrainConfig.hierarchy`):
+
+1. "skill" — a low-level controller pi_L(a | proprioception, z) with z on the unit sphere S^{d-1}.
+   `SkillEnv` wraps the trajectory env: its observation is the proprioception plus z (no path, no
+   task slots), z is redrawn every `z_steps` control steps, and the path task is switched off (no
+   task reward, no deviation termination). The reward is the AMP style reward plus an encoder
+   reward max(0, z . q(window)) from an encoder head that shares the discriminator's trunk, so
+   every z maps to a distinct, clip-like motion.
+2. "high" — a task policy pi_H(z_raw | full observation) whose action is a raw latent; `HighLevelEnv`
+   normalises it onto the sphere and lets the frozen low-level controller produce the PD targets.
+   The task reward (path following) and a fresh AMP discriminator train it; the low level keeps
+   the motion inside the learned skill space.
+
+The executor runs a high-level weight file (it carries its low level) with the same composition
+(`compose_action`), on MJX and on C MuJoCo.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from chatdyn.errors import ChatDynError
+from chatdyn.pedestrian import features as Fe
+from chatdyn.rl import normalize
+from chatdyn.rl.networks import make_mlp
+
+HIERARCHIES = ("direct", "skill", "high")
+
+
+def unit(z: jax.Array) -> jax.Array:
+    """Project raw latents onto the unit sphere (a zero vector maps to the first axis)."""
+    n = jnp.linalg.norm(z, axis=-1, keepdims=True)
+    first = jnp.zeros_like(z).at[..., 0].set(1.0)
+    return jnp.where(n > 1e-6, z / jnp.maximum(n, 1e-6), first)
+
+
+def sample_z(key: jax.Array, dim: int) -> jax.Array:
+    """A uniform direction on S^{dim-1}."""
+    return unit(jax.random.normal(key, (dim,)))
+
+
+def low_obs(obs: jax.Array, z: jax.Array) -> jax.Array:
+    """The low-level observation: the proprioceptive part of an env observation and a unit latent."""
+    return jnp.concatenate([obs[..., : Fe.PROPRIO_SIZE], z], axis=-1)
+
+
+@dataclass(frozen=True)
+class LowLevel:
+    """A pretrained low-level controller (frozen): its MLP params, observation statistics, widths."""
+
+    params: Any  # {"mlp": flax params, "log_std": ...}
+    obs_stats: normalize.RunningStats
+    hidden: tuple[int, ...]
+    latent_dim: int
+    action_size: int
+
+    def net(self):
+        return make_mlp(self.hidden, self.action_size, act="relu", out_scale=0.01)
+
+
+def compose_action(low_net, low_params, low_stats, obs: jax.Array, z_raw: jax.Array) -> jax.Array:
+    """PD action of the low level for a raw latent (the high level's output) and the env observation."""
+    return low_net.apply(low_params["mlp"], normalize.normalize(low_stats, low_obs(obs, unit(z_raw))))
+
+
+class SkillEnv:
+    """Low-level pretraining env: obs = proprioception + z; z redrawn every z_steps = (lo, hi) steps."""
+
+    def __init__(self, base, latent_dim: int, z_steps: tuple[int, int] = (30, 150)):
+        if latent_dim < 2:
+            raise ChatDynError(f"latent_dim must be >= 2, got {latent_dim}")
+        lo, hi = int(z_steps[0]), int(z_steps[1])
+        if not 1 <= lo <= hi:
+            raise ChatDynError(f"z_steps must be 1 <= lo <= hi, got {z_steps}")
+        self.base, self.latent_dim, self.z_steps = base, latent_dim, (lo, hi)
+        self.library = base.library
+        self.cfg = base.cfg
+        self.obs_size = Fe.PROPRIO_SIZE + latent_dim
+        self.action_size = base.action_size
+
+    def _hold(self, key: jax.Array) -> jax.Array:
+        return jax.random.randint(key, (), self.z_steps[0], self.z_steps[1] + 1)
+
+    def reset(self, key: jax.Array, path: jax.Array | None = None):
+        k_base, k_z, k_hold = jax.random.split(key, 3)
+        s = self.base.reset(k_base, path)
+        z = sample_z(k_z, self.latent_dim)
+        info = dict(s.info, z=z, z_timer=self._hold(k_hold))
+        return dataclasses.replace(s, obs=low_obs(s.obs, z), reward=jnp.zeros(()), info=info)
+
+    def step(self, state, action: jax.Array):
+        s = self.base.step(state, action)
+        k = jax.random.fold_in(state.info["key"], s.info["t"])
+        k_z, k_hold = jax.random.split(k)
+        timer = state.info["z_timer"] - 1
+        redraw = timer <= 0
+        z = jnp.where(redraw, sample_z(k_z, self.latent_dim), state.info["z"])
+        timer = jnp.where(redraw, self._hold(k_hold), timer)
+        info = dict(s.info, z=z, z_timer=timer)
+        return dataclasses.replace(s, obs=low_obs(s.obs, z), reward=jnp.zeros(()), info=info)
+
+
+class HighLevelEnv:
+    """Task env for the high level: the action is a raw latent, the frozen low level acts on it."""
+
+    def __init__(self, base, low: LowLevel):
+        if low.action_size != base.action_size:
+            raise ChatDynError(f"low-level controller acts on {low.action_size} joints, the env has {base.action_size}")
+        self.base, self.low = base, low
+        self.library = base.library
+        self.cfg = base.cfg
+        self.obs_size = base.obs_size
+        self.action_size = low.latent_dim
+        self._low_net = low.net()
+
+    def reset(self, key: jax.Array, path: jax.Array | None = None):
+        return self.base.reset(key, path)
+
+    def step(self, state, action: jax.Array):
+        a = compose_action(self._low_net, self.low.params, self.low.obs_stats, state.obs, action)
+        return self.base.step(state, a)
+
+
+def skill_base_config(env_cfg):
+    """The trajectory env's config for skill pretraining: no deviation termination (there is no path task)."""
+    return dataclasses.replace(env_cfg, max_deviation=1e9)
+
+
+def load_low_level(path: str | Path) -> LowLevel:
+    """A low-level weight file written by `train_pedestrian.py --hierarchy skill --export`."""
+    from chatdyn.pedestrian.executor import hidden_sizes
+    from chatdyn.rl import checkpoint
+
+    path = Path(path)
+    if not path.exists():
+        raise ChatDynError(f"{path}: no such low-level controller file")
+    raw, meta = checkpoint.load_params(path)
+    cfg = meta.get("config") or {}
+    if cfg.get("hierarchy") != "skill" or "policy" not in raw or "obs_stats" not in raw:
+        raise ChatDynError(f"{path}: not a low-level skill controller (train one with --hierarchy skill)")
+    params = jax.tree_util.tree_map(jnp.asarray, raw["policy"])
+    st = raw["obs_stats"]
+    stats = normalize.RunningStats(jnp.asarray(st["count"]), jnp.asarray(st["mean"]), jnp.asarray(st["m2"]))
+    layers = params["mlp"]["params"]
+    names = sorted(layers, key=lambda n: int(n.split("_")[-1]))
+    n_in, n_out = int(layers[names[0]]["kernel"].shape[0]), int(layers[names[-1]]["kernel"].shape[1])
+    latent_dim = int(cfg.get("latent_dim", n_in - Fe.PROPRIO_SIZE))
+    if n_in != Fe.PROPRIO_SIZE + latent_dim:
+        raise ChatDynError(f"{path}: low-level input width {n_in} != proprioception {Fe.PROPRIO_SIZE} + latent {latent_dim}")
+    return LowLevel(params, stats, hidden_sizes(params["mlp"]), latent_dim, n_out)
+
+
+def low_level_payload(low: LowLevel) -> dict:
+    """The low level as stored inside a high-level weight file (self-contained for the executor)."""
+    s = low.obs_stats
+    return {"policy": low.params, "obs_stats": {"count": s.count, "mean": s.mean, "m2": s.m2}}
+
+
+__all__ = ["HIERARCHIES", "unit", "sample_z", "low_obs", "LowLevel", "compose_action", "SkillEnv", "HighLevelEnv",
+           "skill_base_config", "load_low_level", "low_level_payload"]
