@@ -65,7 +65,7 @@ class Clock:
         self.wall, self.cpu = time.perf_counter() - self.w, time.process_time() - self.c
 
 
-def bench_size(n: int, graph, duration: float, max_plan: int, device, out_root: Path, video: bool = True) -> dict:
+def bench_size(n: int, graph, duration: float, max_plan: int, device, out_root: Path, with_video: bool = True) -> dict:
     n_plan = n if max_plan <= 0 else min(n, max_plan)
     texts = [INSTRUCTIONS[i % len(INSTRUCTIONS)] for i in range(n_plan)]
     with Clock() as plan_clock:
@@ -90,7 +90,7 @@ def bench_size(n: int, graph, duration: float, max_plan: int, device, out_root: 
         with Clock() as export_clock:
             write_results(run, tmp, video=False, viewer=True, batch=True)
         video = None
-        if n == 1 and video:
+        if n == 1 and with_video:
             from chatdyn.scene.video import render_video
 
             with Clock() as vc:
@@ -192,7 +192,7 @@ def main(argv=None) -> int:
             "command": "python eval/bench_generate.py " + " ".join(argv if argv is not None else sys.argv[1:])}
     rows = []
     for n in sizes:
-        r = bench_size(n, graph, args.duration, args.max_plan, args.device, out, video=not args.no_video)
+        r = bench_size(n, graph, args.duration, args.max_plan, args.device, out, with_video=not args.no_video)
         rows.append(r)
         print(json.dumps(r), flush=True)
     e2e = [] if args.no_e2e else [end_to_end(args.duration, False, out), end_to_end(args.duration, True, out)]

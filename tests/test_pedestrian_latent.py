@@ -134,6 +134,10 @@ def test_skill_then_high_level_train_export_and_execute(tmp_path):
     path = np.stack([np.linspace(0, 1.5, 40), np.zeros(40)], 1)
     rec = executor.rollout(policy, [path], jax.random.PRNGKey(0), backend="native")
     assert rec["xpos"].shape[2:] == (15, 3) and np.isfinite(rec["xpos"]).all()
+    mjx_rec = executor.rollout(policy, [path], jax.random.PRNGKey(0), backend="mjx")  # the batched MJX path
+    assert np.isfinite(mjx_rec["xpos"]).all()
+    # same start and control law; the two simulators agree closely over the first steps (see native.py)
+    np.testing.assert_allclose(mjx_rec["xpos"][0, :3, 0], rec["xpos"][0, :3, 0], atol=2e-3)
     # the high level drives the body: a different latent policy (perturbed weights) moves it differently
     other = dataclasses.replace(policy, params=jax.tree_util.tree_map(lambda p: p * 0.0, policy.params))
     rec2 = executor.rollout(other, [path], jax.random.PRNGKey(0), backend="native")

@@ -17,6 +17,10 @@ COMMANDS = ["chatdyn.map.cli", "chatdyn.plan.cli", "chatdyn.scene.track_cli", "c
             "chatdyn.demo"]
 
 
+# Commands that compile JAX rollouts: they use the persistent compilation cache (compile_cache.py).
+COMPILING = ("generate", "track", "demo")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="chatdyn",
@@ -33,6 +37,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command in COMPILING:
+        from .compile_cache import enable_compile_cache
+
+        enable_compile_cache()
     try:
         return int(args.func(args) or 0)
     except (ChatDynError, FileNotFoundError, IsADirectoryError, PermissionError) as e:
