@@ -23,21 +23,21 @@ import sys
 import time
 
 
-def bench(batch: int, steps: int, iterations: int | None = None, ls_iterations: int | None = None) -> dict:
+def timed_random_rollout(env, batch: int, steps: int):
+    """(final state, compile s, run s) of one jitted scan of `steps` vmapped env steps (observation and
+    reward included: the final state is returned) under small random actions, after two warm-up calls.
+    Any env with reset(key) / step(state, a) / action_size works (ours, MuJoCo Playground's)."""
+    import time
+
     import jax
     import jax.numpy as jnp
-    from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv
-    from chatdyn.pedestrian.motion.library import load_default_library
 
-    cfg = EnvConfig(episode_steps=10_000, solver_iterations=iterations or 0, ls_iterations=ls_iterations or 0)
-    env = PedestrianEnv(load_default_library(), cfg)
-    m = env.mj_model
     reset = jax.jit(jax.vmap(env.reset))
 
     @jax.jit
     def run(state, key):
         def one(s, k):
-            a = 0.2 * jax.random.normal(k, (batch, env.action_size))
+            a = jnp.clip(0.2 * jax.random.normal(k, (batch, env.action_size)), -1.0, 1.0)
             s = jax.vmap(env.step)(s, a)
             return s, s.reward
 
@@ -52,8 +52,20 @@ def bench(batch: int, steps: int, iterations: int | None = None, ls_iterations: 
     compile_s = time.time() - t0
     t0 = time.time()
     s2, r = run(s1, jax.random.PRNGKey(2))
-    jax.block_until_ready(r)
-    dt = time.time() - t0
+    jax.block_until_ready((s2, r))
+    return s2, compile_s, time.time() - t0
+
+
+def bench(batch: int, steps: int, iterations: int | None = None, ls_iterations: int | None = None) -> dict:
+    import jax
+    import jax.numpy as jnp
+    from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv
+    from chatdyn.pedestrian.motion.library import load_default_library
+
+    cfg = EnvConfig(episode_steps=10_000, solver_iterations=iterations or 0, ls_iterations=ls_iterations or 0)
+    env = PedestrianEnv(load_default_library(), cfg)
+    m = env.mj_model
+    s2, compile_s, dt = timed_random_rollout(env, batch, steps)
     z = s2.pipeline_state.qpos[:, 2]
     finite = jnp.all(jnp.isfinite(s2.pipeline_state.qpos), axis=1)
     return {"batch": batch, "steps": steps, "substeps": env.substeps, "iterations": int(m.opt.iterations),

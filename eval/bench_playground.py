@@ -16,7 +16,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))  # bench_pedestrian's timing loop
 
 
 def bench(batch: int, steps: int, env_name: str = "HumanoidWalk", impl: str = "jax") -> dict:
@@ -24,30 +26,11 @@ def bench(batch: int, steps: int, env_name: str = "HumanoidWalk", impl: str = "j
     import jax.numpy as jnp
     from mujoco_playground import registry
 
+    from bench_pedestrian import timed_random_rollout
+
     env = registry.load(env_name, config_overrides={"impl": impl})
     substeps = int(round(env.dt / env.sim_dt))
-    reset = jax.jit(jax.vmap(env.reset))
-
-    @jax.jit
-    def run(state, key):
-        def one(s, k):
-            a = jnp.clip(0.2 * jax.random.normal(k, (batch, env.action_size)), -1.0, 1.0)
-            s = jax.vmap(env.step)(s, a)
-            return s, s.reward
-
-        s, r = jax.lax.scan(one, state, jax.random.split(key, steps))
-        return s, r.mean()
-
-    state = reset(jax.random.split(jax.random.PRNGKey(0), batch))
-    t0 = time.time()
-    s1, r = run(state, jax.random.PRNGKey(1))
-    s1, r = run(s1, jax.random.PRNGKey(3))
-    jax.block_until_ready(r)
-    compile_s = time.time() - t0
-    t0 = time.time()
-    s2, r = run(s1, jax.random.PRNGKey(2))
-    jax.block_until_ready((s2.obs, r))
-    dt = time.time() - t0
+    s2, compile_s, dt = timed_random_rollout(env, batch, steps)
     finite = jnp.all(jnp.isfinite(s2.data.qpos), axis=1)
     return {"env": env_name, "impl": impl, "batch": batch, "steps": steps, "substeps": substeps,
             "action_size": int(env.action_size), "ctrl_dt": float(env.dt), "sim_dt": float(env.sim_dt),
