@@ -274,3 +274,29 @@ def test_demo_with_video(tmp_path, capsys):
     text = capsys.readouterr().out
     assert rc == 0 and "video" in text
     assert (tmp_path / "scene.mp4").exists() or (tmp_path / "scene.gif").exists()
+
+
+def test_offline_planning_in_worker_processes_gives_the_same_plans():
+    """Large offline batches are planned in spawned processes; every scene keeps seed + its index."""
+    from chatdyn.map import load_map
+    from chatdyn.scene import generate as G
+
+    texts = ["a car turns left", "a truck goes straight while a man crosses the road", "a taxi makes a U-turn",
+             "two people walk along the sidewalk"] * 5
+    idx = list(range(12)) + list(range(13, 21))  # a gap, as an empty instruction at index 12 leaves
+    graph = load_map("procedural:intersection")
+    serial = G._plan_all(texts, "procedural:intersection", graph, 5, "offline", 6.0, None, lambda *_: None, idx,
+                         workers=1)
+    seen = []
+    pooled = G._plan_all(texts, "procedural:intersection", graph, 5, "offline", 6.0, None,
+                         lambda stage, done, total: seen.append(done), idx, workers=2)
+    assert len(serial) == len(pooled) == len(texts)
+    from chatdyn.schema import dumps
+
+    def content(p):  # everything but the wall-clock planning time
+        return dumps({k: v for k, v in p.to_dict().items() if k != "planning_seconds"})
+
+    assert all(hasattr(p, "actors") for p in serial)
+    assert [content(a) for a in serial] == [content(b) for b in pooled]
+    assert seen[0] == 0 and seen[-1] == len(texts) and seen == sorted(seen)
+    assert G.plan_workers(8) == 1 and G.plan_workers(64) >= 1

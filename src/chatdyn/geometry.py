@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -51,15 +53,15 @@ def resample(p: np.ndarray, step: float = 1.0, n: int | None = None) -> np.ndarr
     return np.stack([np.interp(t, s, p[:, 0]), np.interp(t, s, p[:, 1])], axis=1)
 
 
-def point_at(p: np.ndarray, s_query: float) -> tuple[np.ndarray, float]:
-    """Position and heading at arc length s (clamped to the polyline)."""
-    s = arc_length(p)
-    sq = float(np.clip(s_query, 0.0, s[-1]))
-    i = int(np.clip(np.searchsorted(s, sq, side="right") - 1, 0, len(p) - 2))
+def point_at(p: np.ndarray, s_query: float, s_cum: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """Position and heading at arc length s (clamped to the polyline); s_cum: arc_length(p) if known."""
+    s = arc_length(p) if s_cum is None else s_cum
+    sq = min(max(float(s_query), 0.0), float(s[-1]))
+    i = min(max(int(np.searchsorted(s, sq, side="right")) - 1, 0), len(p) - 2)
     seg = p[i + 1] - p[i]
     seg_len = max(s[i + 1] - s[i], 1e-12)
     xy = p[i] + seg * (sq - s[i]) / seg_len
-    return xy, float(np.arctan2(seg[1], seg[0]))
+    return xy, math.atan2(seg[1], seg[0])
 
 
 def project(p: np.ndarray, xy) -> tuple[float, float, float]:
@@ -98,16 +100,18 @@ def distance(p: np.ndarray, xy) -> float:
     return float(np.min(np.linalg.norm(a + ab * t[:, None] - xy, axis=1)))
 
 
-def from_frenet(p: np.ndarray, s: float, d: float) -> tuple[np.ndarray, float]:
-    """Inverse of `project`: map (s, d) on polyline p to (xy, heading)."""
-    total = length(p)
+def from_frenet(p: np.ndarray, s: float, d: float, s_cum: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """Inverse of `project`: map (s, d) on polyline p to (xy, heading); s_cum: arc_length(p) if known
+    (the planner calls this ~50 k times per scene on a map's fixed centerlines)."""
+    s_cum = arc_length(p) if s_cum is None else s_cum
+    total = float(s_cum[-1]) if len(s_cum) else 0.0
     if s < 0 or s > total:  # extrapolate along the end segment
-        xy0, h = point_at(p, 0.0 if s < 0 else total)
-        xy0 = xy0 + (s - (0.0 if s < 0 else total)) * np.array([np.cos(h), np.sin(h)])
+        end = 0.0 if s < 0 else total
+        xy0, h = point_at(p, end, s_cum)
+        xy0 = xy0 + (s - end) * np.array([math.cos(h), math.sin(h)])
     else:
-        xy0, h = point_at(p, s)
-    normal = np.array([-np.sin(h), np.cos(h)])
-    return xy0 + d * normal, h
+        xy0, h = point_at(p, s, s_cum)
+    return xy0 + d * np.array([-math.sin(h), math.cos(h)]), h
 
 
 def offset(p: np.ndarray, d) -> np.ndarray:

@@ -270,7 +270,16 @@ class LaneGraph:
         return s, d
 
     def to_xy(self, lane_id: str, s: float, d: float = 0.0) -> tuple[np.ndarray, float]:
-        return geo.from_frenet(self.lanes[lane_id].centerline, s, d)
+        cl = self.lanes[lane_id].centerline
+        return geo.from_frenet(cl, s, d, self._arc_length(lane_id, cl))
+
+    def _arc_length(self, lane_id: str, centerline: np.ndarray) -> np.ndarray:
+        """Cumulative arc length of a lane's centerline, cached while that array stays the lane's."""
+        cache = self.__dict__.setdefault("_s_cum", {})
+        hit = cache.get(lane_id)
+        if hit is None or hit[0] is not centerline:
+            hit = cache[lane_id] = (centerline, geo.arc_length(centerline))
+        return hit[1]
 
     def neighbor(self, lane_id: str, side: str) -> str | None:
         """Same-direction lane to the 'left' or 'right'."""

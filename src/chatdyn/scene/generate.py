@@ -107,33 +107,79 @@ def _uses_server(llm) -> bool:
     return True  # an LLMConfig or a client object: let it see many requests at once
 
 
-def _plan_all(texts: list[str], map_spec: str, graph, seed: int, llm, duration: float, config,
-              progress: Progress, indices: list[int]) -> list:
+def plan_workers(n_instructions: int) -> int:
+    """Processes for offline planning: one below 32 instructions (a worker costs ~1-2 s to start), else
+    one per core up to 16 (the offline planner is ~0.2-0.4 s of single-threaded Python per scene)."""
+    import os
+
+    if n_instructions < 32:
+        return 1
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, min(16, cores))
+
+
+def _plan_chunk(part: list[str], idx: list[int], map_spec: str, graph, seed: int, llm, duration: float,
+                config) -> list:
+    """Plan one chunk; scene i always gets the seed seed + i (plan_scenes' numbering)."""
     from ..plan.planner import plan_scenes_async
 
-    chunk = LLM_CHUNK if _uses_server(llm) else OFFLINE_CHUNK
-    out = []
-    progress("plan", 0, len(texts))
-    for start in range(0, len(texts), chunk):
-        part = texts[start:start + chunk]
-        idx = indices[start:start + chunk]
-        if idx == list(range(idx[0], idx[0] + len(idx))):
-            # plan_scenes gives scene i the seed seed + i: keep that numbering across chunks.
-            out += run_sync(plan_scenes_async(part, map_spec, seed=seed + idx[0], llm=llm, duration=duration,
-                                               config=config, graph=graph))
-        else:  # skipped (bad) entries in between: one call per instruction keeps each its own seed
-            for i, text in zip(idx, part):
-                out += run_sync(plan_scenes_async([text], map_spec, seed=seed + i, llm=llm, duration=duration,
-                                                   config=config, graph=graph))
-        progress("plan", len(out), len(texts))
+    if idx == list(range(idx[0], idx[0] + len(idx))):
+        return run_sync(plan_scenes_async(part, map_spec, seed=seed + idx[0], llm=llm, duration=duration,
+                                          config=config, graph=graph))
+    out = []  # skipped (bad) entries in between: one call per instruction keeps each its own seed
+    for i, text in zip(idx, part):
+        out += run_sync(plan_scenes_async([text], map_spec, seed=seed + i, llm=llm, duration=duration,
+                                          config=config, graph=graph))
     return out
+
+
+_PLANNER: dict = {}
+
+
+def _init_planner(graph) -> None:
+    _PLANNER["graph"] = graph
+
+
+def _plan_chunk_in_worker(part, idx, map_spec, seed, duration, config) -> list:
+    return _plan_chunk(part, idx, map_spec, _PLANNER["graph"], seed, "offline", duration, config)
+
+
+def _plan_all(texts: list[str], map_spec: str, graph, seed: int, llm, duration: float, config,
+              progress: Progress, indices: list[int], workers: int | None = None) -> list:
+    """Plans in order. Offline planning of large batches runs in `workers` spawned processes (default
+    `plan_workers(n)`): the same plans as in one process, since each scene's seed is its index."""
+    server = _uses_server(llm)
+    chunk = LLM_CHUNK if server else OFFLINE_CHUNK
+    parts = [(texts[a:a + chunk], indices[a:a + chunk]) for a in range(0, len(texts), chunk)]
+    n_workers = 1 if server else (plan_workers(len(texts)) if workers is None else max(1, int(workers)))
+    progress("plan", 0, len(texts))
+    if n_workers == 1 or len(parts) == 1:
+        out = []
+        for part, idx in parts:
+            out += _plan_chunk(part, idx, map_spec, graph, seed, llm, duration, config)
+            progress("plan", len(out), len(texts))
+        return out
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    done: list = [None] * len(parts)
+    count = 0
+    with ProcessPoolExecutor(min(n_workers, len(parts)), mp_context=mp.get_context("spawn"),
+                             initializer=_init_planner, initargs=(graph,)) as pool:
+        futs = {pool.submit(_plan_chunk_in_worker, part, idx, map_spec, seed, duration, config): k
+                for k, (part, idx) in enumerate(parts)}
+        for f in as_completed(futs):
+            done[futs[f]] = f.result()
+            count += len(done[futs[f]])
+            progress("plan", count, len(texts))
+    return [p for part in done for p in part]
 
 
 # ------------------------------------------------------------------------------------ public API
 
 def generate(instructions: list[str], map: str, *, seed: int = 0, llm=None, device=None, duration: float | None = None,
              config=None, graph=None, vehicle_params=None, pedestrian_params=None, key=None,
-             progress: Progress | None = None) -> GenerateRun:
+             progress: Progress | None = None, plan_workers: int | None = None) -> GenerateRun:
     """generate_scenes with the loaded map and the stage timings (for the CLI and the benchmark)."""
     from ..map import load_map
     from ..plan.planner import DEFAULT_DURATION, PlanFailure
@@ -165,7 +211,7 @@ def generate(instructions: list[str], map: str, *, seed: int = 0, llm=None, devi
 
     t0 = time.perf_counter()
     planned = _plan_all([r.instruction.strip() for r in todo], map, graph, seed, llm, duration, config, progress,
-                        [r.index for r in todo]) if todo else []
+                        [r.index for r in todo], plan_workers) if todo else []
     seconds["planning"] = time.perf_counter() - t0
     ok = []
     for r, p in zip(todo, planned):
@@ -203,7 +249,8 @@ def generate_scenes(instructions: list[str], map: str, *, seed: int = 0, llm=Non
     map: a map spec ('procedural:intersection', a file path). llm: None (a configured server, else the
     offline planner), 'offline', 'openai', an LLMConfig or a client. device: None, 'cpu', 'gpu' or a
     jax.Device. duration: seconds per scene (default the planner's 12 s). Further keywords
-    (vehicle_params, pedestrian_params, key, config, graph, progress) go to `generate`."""
+    (vehicle_params, pedestrian_params, key, config, graph, progress, plan_workers: processes for
+    offline planning, default one per core from 32 instructions on) go to `generate`."""
     return generate(instructions, map, seed=seed, llm=llm, device=device, duration=duration, **kwargs).results
 
 
