@@ -5,9 +5,10 @@
 Scenes cycle through eight instructions of 1 to 8 actors on procedural:intersection (scene i uses
 seed i), planned by the offline planner. For each size the stages are timed separately:
 
-- planning: plan_scenes on min(size, --max-plan) instructions. Above --max-plan the planned scenes
-  are repeated to fill the batch (execution and export cost the same for a repeat) and the table
-  says how many were planned; --max-plan 0 plans every scene.
+- planning: generate's plan_batch (offline planner; worker processes from 32 instructions on) on
+  min(size, --max-plan) instructions. Above --max-plan the planned scenes are repeated to fill the
+  batch (execution and export cost the same for a repeat) and the table says how many were planned;
+  --max-plan 0 plans every scene.
 - vehicle rollout / pedestrian rollout / check: execute_plans twice on the same batch; the first
   (cold) call includes jit compiling, the second (warm) does not; compile = cold - warm.
 - export: scene.json, scene.npz, vehicles.csv, BVHs, map.json and index.html for every scene (no
@@ -35,9 +36,8 @@ from pathlib import Path
 import jax
 
 from chatdyn.map import load_map
-from chatdyn.plan.planner import plan_scenes
 from chatdyn.scene.execute import execute_plans
-from chatdyn.scene.generate import GenerateRun, SceneResult, write_results
+from chatdyn.scene.generate import GenerateRun, SceneResult, plan_batch, write_results
 
 MAP = "procedural:intersection"
 INSTRUCTIONS = [
@@ -69,7 +69,7 @@ def bench_size(n: int, graph, duration: float, max_plan: int, device, out_root: 
     n_plan = n if max_plan <= 0 else min(n, max_plan)
     texts = [INSTRUCTIONS[i % len(INSTRUCTIONS)] for i in range(n_plan)]
     with Clock() as plan_clock:
-        planned = plan_scenes(texts, MAP, seed=0, duration=duration)
+        planned = plan_batch(texts, MAP, graph, 0, "offline", duration, None, lambda *_: None, list(range(n_plan)))
     plans = [p for p in planned if hasattr(p, "actors")]
     failed = n_plan - len(plans)
     plans = [plans[i % len(plans)] for i in range(n)]

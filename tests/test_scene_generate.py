@@ -285,10 +285,10 @@ def test_offline_planning_in_worker_processes_gives_the_same_plans():
              "two people walk along the sidewalk"] * 5
     idx = list(range(12)) + list(range(13, 21))  # a gap, as an empty instruction at index 12 leaves
     graph = load_map("procedural:intersection")
-    serial = G._plan_all(texts, "procedural:intersection", graph, 5, "offline", 6.0, None, lambda *_: None, idx,
+    serial = G.plan_batch(texts, "procedural:intersection", graph, 5, "offline", 6.0, None, lambda *_: None, idx,
                          workers=1)
     seen = []
-    pooled = G._plan_all(texts, "procedural:intersection", graph, 5, "offline", 6.0, None,
+    pooled = G.plan_batch(texts, "procedural:intersection", graph, 5, "offline", 6.0, None,
                          lambda stage, done, total: seen.append(done), idx, workers=2)
     assert len(serial) == len(pooled) == len(texts)
     from chatdyn.schema import dumps

@@ -48,6 +48,9 @@ def main(argv=None) -> int:
                          "skill controller; high: a task policy over the latents of --low-level")
     ap.add_argument("--low-level", type=Path, default=None, help="--hierarchy high: the skill run's --export file")
     ap.add_argument("--latent-dim", type=int, default=None, help="skill latent size (default 32)")
+    ap.add_argument("--plan-paths", type=int, default=None,
+                    help="planner pedestrian paths in the training mix (pool size; 0 = random paths only; "
+                         "full default 256, a quarter of the episodes)")
     ap.add_argument("--log", type=Path, default=None, help="append one JSON line per iteration")
     ap.add_argument("--export", type=Path, default=None, help="write the policy weights (msgpack) at the end")
     ap.add_argument("--keep", type=int, default=2, help="checkpoints kept in --ckpt")
@@ -80,6 +83,10 @@ def main(argv=None) -> int:
         cfg = dataclasses.replace(cfg, use_amp=False)
     if args.task_warmup is not None:
         cfg = dataclasses.replace(cfg, task_warmup=args.task_warmup)
+    if args.plan_paths is not None:
+        if args.plan_paths < 0:
+            ap.error("--plan-paths must be >= 0")
+        cfg = dataclasses.replace(cfg, plan_paths=args.plan_paths)
     if args.hierarchy == "high" and args.low_level is None:
         ap.error("--hierarchy high needs --low-level (the weight file a --hierarchy skill run exported)")
     cfg = dataclasses.replace(cfg, hierarchy=args.hierarchy, low_level=str(args.low_level or ""),

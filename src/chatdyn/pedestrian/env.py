@@ -59,6 +59,9 @@ class EnvConfig:
     max_joint_vel: float = 30.0
     blowup_qvel: float = 1e3
     fallen_clearance: float = 0.03  # fallen starts: lowest geom point this high above the floor
+    # share of training episodes that follow a path from the planner's pedestrian plans (the env's
+    # path_pool, see plan_paths.py) instead of a random smooth path; ignored without a pool
+    plan_path_prob: float = 0.25
 
 
 @jax.tree_util.register_dataclass
@@ -79,6 +82,11 @@ def body_velocities(d: mjx.Data) -> tuple[jax.Array, jax.Array]:
     # cvel is expressed at the subtree centre of mass of the root body
     offset = d.xpos[1:] - d.subtree_com[1]
     return lin_com + jnp.cross(ang, offset), ang
+
+
+def path_len_of(cfg: EnvConfig) -> int:
+    """Points of an episode's path: every control step plus the observation's look-ahead."""
+    return cfg.episode_steps + cfg.traj_points * cfg.traj_stride + 2
 
 
 def random_path(key: jax.Array, cfg: EnvConfig, n: int, dt: float) -> tuple[jax.Array, jax.Array]:
@@ -119,7 +127,7 @@ def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
 
 
 class PedestrianEnv:
-    def __init__(self, library: MotionLibrary, config: EnvConfig = EnvConfig(), mj_model=None):
+    def __init__(self, library: MotionLibrary, config: EnvConfig = EnvConfig(), mj_model=None, path_pool=None):
         self.cfg = config
         self.mj_model = copy.copy(mj_model if mj_model is not None else H.model())
         if config.solver_iterations:
@@ -135,7 +143,14 @@ class PedestrianEnv:
         self._act_mid = jnp.asarray((lo + hi) / 2, jnp.float32)
         self._act_half = jnp.asarray((hi - lo) / 2, jnp.float32)
         self.action_size = int(self.mj_model.nu)
-        self.path_len = config.episode_steps + config.traj_points * config.traj_stride + 2
+        self.path_len = path_len_of(config)
+        # planner paths in the local frame (origin, heading +x), (P, path_len, 2); None: random paths only
+        self.path_pool = None
+        if path_pool is not None:
+            pool = np.asarray(path_pool, np.float32)
+            if pool.ndim != 3 or pool.shape[1:] != (self.path_len, 2) or not np.isfinite(pool).all():
+                raise ValueError(f"path_pool must be finite (P, {self.path_len}, 2), got {pool.shape}")
+            self.path_pool = jnp.asarray(pool)
         self._ref_qpos = jnp.asarray(library.qpos)
         self._ref_qvel = jnp.asarray(library.qvel)
         self._ref_frames = library.num_frames
@@ -230,6 +245,10 @@ class PedestrianEnv:
             yaw = want
         else:
             local, _ = random_path(k_path, self.cfg, self.path_len, self.dt)
+            if self.path_pool is not None and self.cfg.plan_path_prob > 0:
+                k_use, k_pick = jax.random.split(jax.random.fold_in(k_path, 1))
+                planned = self.path_pool[jax.random.randint(k_pick, (), 0, self.path_pool.shape[0])]
+                local = jnp.where(jax.random.uniform(k_use) < self.cfg.plan_path_prob, planned, local)
             c, s = jnp.cos(yaw), jnp.sin(yaw)
             path = local @ jnp.array([[c, s], [-s, c]]) + qpos[:2]
         d = mjx.forward(self.model, self._data0.replace(qpos=qpos, qvel=qvel, ctrl=qpos[7:]))
@@ -277,12 +296,12 @@ class PedestrianEnv:
         return State(d, obs, task_reward, done.astype(jnp.float32), metrics, info)
 
 
-def make_env(config: EnvConfig = EnvConfig(), library: MotionLibrary | None = None) -> PedestrianEnv:
+def make_env(config: EnvConfig = EnvConfig(), library: MotionLibrary | None = None, path_pool=None) -> PedestrianEnv:
     if library is None:
         from chatdyn.pedestrian.motion.library import load_default_library
 
         library = load_default_library()
-    return PedestrianEnv(library, config)
+    return PedestrianEnv(library, config, path_pool=path_pool)
 
 
-__all__ = ["EnvConfig", "State", "PedestrianEnv", "make_env", "random_path", "body_velocities"]
+__all__ = ["EnvConfig", "State", "PedestrianEnv", "make_env", "random_path", "path_len_of", "body_velocities"]

@@ -83,13 +83,16 @@ class TrainConfig:
     z_steps: tuple[int, int] = (30, 150)  # control steps a skill latent is held (1-5 s)
     w_enc: float = 0.5
     low_level: str = ""
+    # paths from the planner's pedestrian plans in the training mix (plan_paths.py; a share
+    # env.plan_path_prob of the episodes); 0 = random smooth paths only
+    plan_paths: int = 256
     checkpoint_every: int = 50
     seed: int = 0
     env: EnvConfig = field(default_factory=EnvConfig)
 
 
 TINY = TrainConfig(num_envs=4, rollout_len=4, update_epochs=1, num_minibatches=2, policy_hidden=(32, 32),
-                   value_hidden=(32, 32), disc_hidden=(32,), checkpoint_every=1, learning_rate=1e-3,
+                   value_hidden=(32, 32), disc_hidden=(32,), checkpoint_every=1, learning_rate=1e-3, plan_paths=0,
                    disc_learning_rate=1e-3, init_log_std=-1.0, env=EnvConfig(episode_steps=20, traj_points=4))
 FULL = TrainConfig()
 PAPER = TrainConfig(policy_hidden=(2048, 1024), value_hidden=(1024, 512), disc_hidden=(1024, 512))
@@ -245,8 +248,18 @@ def make_env_for(cfg: TrainConfig):
         low = latent.load_low_level(cfg.low_level)
         if low.latent_dim != cfg.latent_dim:
             raise ChatDynError(f"{cfg.low_level}: latent_dim {low.latent_dim}, the config says {cfg.latent_dim}")
-        return latent.HighLevelEnv(make_env(cfg.env), low)
-    return make_env(cfg.env)
+        return latent.HighLevelEnv(make_env(cfg.env, path_pool=_path_pool(cfg)), low)
+    return make_env(cfg.env, path_pool=_path_pool(cfg))
+
+
+def _path_pool(cfg: TrainConfig):
+    """The planner-path pool of a config (None when it trains on random paths only); deterministic."""
+    if cfg.plan_paths <= 0 or cfg.env.plan_path_prob <= 0:
+        return None
+    from chatdyn.pedestrian.env import path_len_of
+    from chatdyn.pedestrian.plan_paths import planner_paths
+
+    return planner_paths(cfg.plan_paths, path_len_of(cfg.env), seed=cfg.seed)
 
 
 def init_learner(cfg: TrainConfig, key: jax.Array, obs_size: int, action_size: int, disc_in: int) -> Learner:

@@ -144,7 +144,7 @@ def _plan_chunk_in_worker(part, idx, map_spec, seed, duration, config) -> list:
     return _plan_chunk(part, idx, map_spec, _PLANNER["graph"], seed, "offline", duration, config)
 
 
-def _plan_all(texts: list[str], map_spec: str, graph, seed: int, llm, duration: float, config,
+def plan_batch(texts: list[str], map_spec: str, graph, seed: int, llm, duration: float, config,
               progress: Progress, indices: list[int], workers: int | None = None) -> list:
     """Plans in order. Offline planning of large batches runs in `workers` spawned processes (default
     `plan_workers(n)`): the same plans as in one process, since each scene's seed is its index."""
@@ -210,7 +210,7 @@ def generate(instructions: list[str], map: str, *, seed: int = 0, llm=None, devi
             todo.append(r)
 
     t0 = time.perf_counter()
-    planned = _plan_all([r.instruction.strip() for r in todo], map, graph, seed, llm, duration, config, progress,
+    planned = plan_batch([r.instruction.strip() for r in todo], map, graph, seed, llm, duration, config, progress,
                         [r.index for r in todo], plan_workers) if todo else []
     seconds["planning"] = time.perf_counter() - t0
     ok = []
