@@ -300,3 +300,4 @@ def test_offline_planning_in_worker_processes_gives_the_same_plans():
     assert [content(a) for a in serial] == [content(b) for b in pooled]
     assert seen[0] == 0 and seen[-1] == len(texts) and seen == sorted(seen)
     assert G.plan_workers(8) == 1 and G.plan_workers(64) >= 1
+    assert G.export_workers(8) == G.export_workers(31) == 1 and 1 <= G.export_workers(4096) <= 16

@@ -287,13 +287,13 @@ def _write_one(scene, d: Path) -> dict:
 
 
 def export_workers(n_scenes: int) -> int:
-    """Processes for writing n scenes: one for small batches (a worker costs ~1 s to start), else one
-    per core up to 16 (a scene with pedestrians takes ~0.1-0.4 s to write, mostly BVH text and JSON)."""
+    """Processes for writing n scenes: one per 32 scenes, up to one per core and 16. A spawned worker
+    costs seconds to start (it imports the caller's modules; with 16 at once on the H100 host 64
+    scenes took 18 s to write, 1024 took 27 s) and a scene with pedestrians ~0.1-0.4 s to write."""
     import os
 
-    if n_scenes < 16:
-        return 1
-    return max(1, min(16, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, min(16, cores, n_scenes // 32))
 
 
 def write_results(run: GenerateRun, out_dir: str | Path, *, video: bool = True, viewer: bool = True,
