@@ -170,13 +170,14 @@ def markdown(result: dict) -> str:
               "Kinetic-feature FID/Div are ours (see eval/pedestrian_eval.py), not comparable to the paper's numbers."]
     for name, r in result["methods"].items():
         if r is not None and r.get("meta"):
-            lines.append(f"- {name}: {r['meta']}")
+            lines.append(f"- {name} ({r.get('control', 'direct PD targets')}): {r['meta']}")
     return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--weights", type=Path, required=True, help="ours: PPO + AMP")
+    ap.add_argument("--weights", type=Path, required=True,
+                    help="ours: PPO + AMP (the hierarchical export of --hierarchy high, or any policy)")
     ap.add_argument("--no-amp-weights", type=Path, default=None, help="baseline: PPO without AMP")
     ap.add_argument("--direct-pd-weights", type=Path, default=None, help="baseline: plain AMP, direct PD actions")
     ap.add_argument("--paths", type=int, default=256)
@@ -214,7 +215,9 @@ def main(argv=None) -> int:
         r_low, feats_low = evaluate(policy, low, args.seed + 1, args.backend)
         r.update(realism(feats, ref))
         lo = realism(feats_low, ref_low) if len(ref_low) > 1 else {"FID": float("nan"), "Div": float("nan")}
-        r.update({"l-FID": lo["FID"], "l-Div": lo["Div"], "low": r_low, "weights": str(w),
+        control = ("hierarchical: latent %d-D over a pretrained low level" % policy.low.latent_dim
+                   if policy.low is not None else "direct PD targets")
+        r.update({"l-FID": lo["FID"], "l-Div": lo["Div"], "low": r_low, "weights": str(w), "control": control,
                   "meta": {k: policy.meta.get(k) for k in ("command", "iteration", "device") if k in policy.meta}})
         result["methods"][name] = r
         print(name, json.dumps({k: v for k, v in r.items() if k not in ("low", "meta")}), flush=True)
