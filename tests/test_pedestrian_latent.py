@@ -129,6 +129,16 @@ def test_skill_then_high_level_train_export_and_execute(tmp_path):
 
     assert tp.main(["--config", "tiny", "--hierarchy", "high", "--low-level", str(low_file), "--latent-dim", "4",
                     "--ckpt", str(tmp_path / "ck_high"), "--iterations", "1", "--export", str(high_file)]) == 0
+    # the high level is scored by the skill stage's discriminator and leaves it untouched
+    from chatdyn.pedestrian import ppo
+    from chatdyn.rl import checkpoint
+
+    low = latent.load_low_level(low_file)
+    assert low.disc is not None
+    ck = tmp_path / "ck_high"
+    learner, _, _, _ = ppo.restore_checkpoint_file(ck / f"ckpt_{checkpoint.latest_step(ck):09d}.msgpack")
+    for a, b in zip(jax.tree.leaves(learner.disc), jax.tree.leaves(low.disc)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     policy = executor.load_policy(high_file)
     assert policy.low is not None and policy.low.latent_dim == 4 and policy.low_key[2] == NJ
     path = np.stack([np.linspace(0, 1.5, 40), np.zeros(40)], 1)

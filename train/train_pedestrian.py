@@ -123,6 +123,8 @@ def main(argv=None) -> int:
         payload = {"policy": learner.policy, "obs_stats": {"count": s.count, "mean": s.mean, "m2": s.m2}}
         if cfg.hierarchy == "high":  # self-contained: the executor needs the frozen low level too
             payload["low"] = latent.low_level_payload(trainer.env.low)
+        if cfg.hierarchy == "skill":  # the high level's style critic (frozen there)
+            payload["disc"] = learner.disc
         checkpoint.save_params(args.export, payload,
                                meta={"command": " ".join(sys.argv), "iteration": int(learner.iteration),
                                      "config": dataclasses.asdict(cfg), "device": str(jax.devices()[0]),

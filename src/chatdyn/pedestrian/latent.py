@@ -10,8 +10,10 @@ Two stages, both trained by the PPO + AMP trainer (ppo.py, `TrainConfig.hierarch
    every z maps to a distinct, clip-like motion.
 2. "high" — a task policy pi_H(z_raw | full observation) whose action is a raw latent; `HighLevelEnv`
    normalises it onto the sphere and lets the frozen low-level controller produce the PD targets.
-   The task reward (path following) and a fresh AMP discriminator train it; the low level keeps
-   the motion inside the learned skill space.
+   Its reward is the task reward (path following) plus the style reward of the skill stage's
+   discriminator, kept frozen (as ASE does; `TrainConfig.high_disc = "frozen"`, or "train" for a
+   fresh one): the low level keeps the motion inside the learned skill space and the pretrained
+   critic scores it without a new adversarial game.
 
 The executor runs a high-level weight file (it carries its low level) with the same composition
 (`compose_action`), on MJX and on C MuJoCo.
@@ -61,6 +63,7 @@ class LowLevel:
     hidden: tuple[int, ...]
     latent_dim: int
     action_size: int
+    disc: Any = None  # the skill stage's discriminator + encoder params (the high level's style critic)
 
     def net(self):
         return make_mlp(self.hidden, self.action_size, act="relu", out_scale=0.01)
@@ -155,7 +158,8 @@ def load_low_level(path: str | Path) -> LowLevel:
     latent_dim = int(cfg.get("latent_dim", n_in - Fe.PROPRIO_SIZE))
     if n_in != Fe.PROPRIO_SIZE + latent_dim:
         raise ChatDynError(f"{path}: low-level input width {n_in} != proprioception {Fe.PROPRIO_SIZE} + latent {latent_dim}")
-    return LowLevel(params, stats, hidden_sizes(params["mlp"]), latent_dim, n_out)
+    disc = jax.tree_util.tree_map(jnp.asarray, raw["disc"]) if "disc" in raw else None
+    return LowLevel(params, stats, hidden_sizes(params["mlp"]), latent_dim, n_out, disc)
 
 
 def low_level_payload(low: LowLevel) -> dict:

@@ -83,6 +83,7 @@ class TrainConfig:
     z_steps: tuple[int, int] = (30, 150)  # control steps a skill latent is held (1-5 s)
     w_enc: float = 0.5
     low_level: str = ""
+    high_disc: str = "frozen"  # "high": the skill stage's discriminator, frozen; "train": a fresh one
     # paths from the planner's pedestrian plans in the training mix (plan_paths.py; a share
     # env.plan_path_prob of the episodes); 0 = random smooth paths only
     plan_paths: int = 256
@@ -229,9 +230,15 @@ def sizes_of(cfg: TrainConfig) -> tuple[int, int]:
     return obs_size_of(cfg.env), H.NUM_JOINTS
 
 
+def frozen_disc(cfg: TrainConfig) -> bool:
+    """A high level scored by the skill stage's discriminator, which it does not train."""
+    return cfg.hierarchy == "high" and cfg.high_disc == "frozen"
+
+
 def disc_outputs(cfg: TrainConfig) -> int:
-    """The discriminator's heads: its logit, plus the skill encoder's latent when pretraining skills."""
-    return 1 + (cfg.latent_dim if cfg.hierarchy == "skill" else 0)
+    """The discriminator's heads: its logit, plus the skill encoder's latent when pretraining skills
+    (and when a high level reuses that discriminator)."""
+    return 1 + (cfg.latent_dim if cfg.hierarchy == "skill" or frozen_disc(cfg) else 0)
 
 
 def make_env_for(cfg: TrainConfig):
@@ -242,6 +249,8 @@ def make_env_for(cfg: TrainConfig):
         raise ChatDynError(f"hierarchy {cfg.hierarchy!r}: expected one of {', '.join(latent.HIERARCHIES)}")
     if cfg.hierarchy == "skill":
         return latent.SkillEnv(make_env(latent.skill_base_config(cfg.env)), cfg.latent_dim, cfg.z_steps)
+    if cfg.high_disc not in ("frozen", "train"):
+        raise ChatDynError(f"high_disc {cfg.high_disc!r}: expected 'frozen' or 'train'")
     if cfg.hierarchy == "high":
         if not cfg.low_level:
             raise ChatDynError("hierarchy 'high' needs low_level: the weight file of a --hierarchy skill run")
@@ -320,8 +329,23 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
     policy_net, value_net, disc_net, tx_p, tx_v, tx_d = _nets(cfg, env.action_size)
     v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
 
+    frozen = frozen_disc(cfg)
+    if frozen:
+        low_disc = getattr(getattr(env, "low", None), "disc", None)
+        if low_disc is None:
+            raise ChatDynError(f"{cfg.low_level}: the low-level file has no discriminator to score the high level "
+                               "(re-export the skill run, or set high_disc='train')")
+        probe = init_learner(cfg, jax.random.PRNGKey(0), env.obs_size, env.action_size, W * F).disc
+        if jax.tree_util.tree_structure(probe) != jax.tree_util.tree_structure(low_disc) or any(
+                a.shape != b.shape for a, b in zip(jax.tree.leaves(probe), jax.tree.leaves(low_disc))):
+            raise ChatDynError(f"{cfg.low_level}: its discriminator does not have this config's layout "
+                               f"(disc_hidden {cfg.disc_hidden}, latent_dim {cfg.latent_dim})")
+
     def init(key):
-        return init_learner(cfg, key, env.obs_size, env.action_size, W * F)
+        learner = init_learner(cfg, key, env.obs_size, env.action_size, W * F)
+        if frozen:
+            learner = dataclasses.replace(learner, disc=jax.tree_util.tree_map(jnp.asarray, low_disc))
+        return learner
 
     def norm_feat(f):
         return (f - feat_mean) / feat_std
@@ -438,7 +462,7 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
                 uv, ov = tx_v.update(gv, l.opt_value, l.value)
                 l = dataclasses.replace(l, policy=optax.apply_updates(l.policy, up), opt_policy=op,
                                         value=optax.apply_updates(l.value, uv), opt_value=ov)
-                if cfg.use_amp:
+                if cfg.use_amp and not frozen:
                     e_idx = jax.random.choice(kk, starts, (mb,))
                     e_win = amp.windows(expert_norm, e_idx, W)
                     def d_loss(dp):
