@@ -141,3 +141,28 @@ def test_task_weight_ramps_in():
     # a checkpoint's config round-trips the new field; older configs without it get the default
     assert ppo.config_from_dict(dataclasses.asdict(cfg)).task_warmup == 10
     assert ppo.config_from_dict({"w_task": 0.5}).task_warmup == 0
+
+
+def test_disc_replay_ring_fills_one_slot_per_iteration():
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from chatdyn.pedestrian import ppo
+
+    cfg = dataclasses.replace(ppo.TINY, disc_replay=2)
+    trainer = ppo.make_train(cfg)
+    learner = trainer.place(trainer.init(jax.random.PRNGKey(0)))
+    env_state, hist = trainer.init_envs(jax.random.PRNGKey(1))
+    start = np.asarray(hist["replay"])
+    assert start.shape == (cfg.num_envs, 2, hist["win"].shape[1] * hist["win"].shape[2])
+    learner, env_state, hist, m = trainer.iteration(learner, env_state, hist)
+    after1 = np.asarray(hist["replay"])
+    assert np.isfinite(after1).all() and all(np.isfinite(m[k]) for k in ppo.LOSS_KEYS)
+    assert not np.allclose(after1[:, 0], start[:, 0]) and np.array_equal(after1[:, 1], start[:, 1])
+    learner, env_state, hist, m = trainer.iteration(learner, env_state, hist)
+    after2 = np.asarray(hist["replay"])
+    assert np.array_equal(after2[:, 0], after1[:, 0]) and not np.allclose(after2[:, 1], start[:, 1])
+    assert int(learner.iteration) == 2 and float(jnp.isfinite(m["disc_loss"]))
+    with pytest.raises(Exception, match="disc_replay"):
+        ppo.make_train(dataclasses.replace(ppo.TINY, disc_replay=-1))

@@ -51,6 +51,8 @@ def main(argv=None) -> int:
     ap.add_argument("--plan-paths", type=int, default=None,
                     help="planner pedestrian paths in the training mix (pool size; 0 = random paths only; "
                          "full default 256, a quarter of the episodes)")
+    ap.add_argument("--disc-replay", type=int, default=None,
+                    help="AMP replay: past policy windows kept per env for the discriminator (0 = off, default)")
     ap.add_argument("--log", type=Path, default=None, help="append one JSON line per iteration")
     ap.add_argument("--export", type=Path, default=None, help="write the policy weights (msgpack) at the end")
     ap.add_argument("--keep", type=int, default=2, help="checkpoints kept in --ckpt")
@@ -83,6 +85,8 @@ def main(argv=None) -> int:
         cfg = dataclasses.replace(cfg, use_amp=False)
     if args.task_warmup is not None:
         cfg = dataclasses.replace(cfg, task_warmup=args.task_warmup)
+    if args.disc_replay is not None:
+        cfg = dataclasses.replace(cfg, disc_replay=args.disc_replay)
     if args.plan_paths is not None:
         if args.plan_paths < 0:
             ap.error("--plan-paths must be >= 0")

@@ -11,6 +11,9 @@ in AMP, value and discriminator 512-256) that is about 10 MB, small enough to br
 GPU call (one $OUT file; kept out of git, train/checkpoints/ is ignored). The paper's 2048-1024 policy ("paper" config, value and discriminator 1024-512) makes
 about 33 MB.
 
+With `disc_replay` > 0 the discriminator also sees past policy samples (AMP's replay buffer, kept
+per env beside the AMP window history, not checkpointed: a resume starts it afresh).
+
 Non-finite samples (a simulation the env could not save) are masked out of the losses, the
 observation statistics and the discriminator, counted in the metrics (`nonfinite`), and their envs
 reset; a non-finite loss stops training with an error before anything is checkpointed.
@@ -87,6 +90,11 @@ class TrainConfig:
     # paths from the planner's pedestrian plans in the training mix (plan_paths.py; a share
     # env.plan_path_prob of the episodes); 0 = random smooth paths only
     plan_paths: int = 256
+    # AMP's replay of past policy samples for the discriminator: each env keeps `disc_replay` windows
+    # from earlier rollouts (one per iteration, ring; not checkpointed) and a `disc_replay_frac` share
+    # of every discriminator minibatch's policy side is drawn from them (0 = current samples only)
+    disc_replay: int = 0
+    disc_replay_frac: float = 0.5
     checkpoint_every: int = 50
     seed: int = 0
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -318,6 +326,9 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
                                    f"minibatches; use fewer devices or more envs")
     env = env if env is not None else make_env_for(cfg)
     skill = cfg.hierarchy == "skill"
+    R = int(cfg.disc_replay)
+    if R < 0 or not 0.0 <= cfg.disc_replay_frac <= 1.0:
+        raise ChatDynError(f"disc_replay must be >= 0 and disc_replay_frac in [0, 1], got {R}, {cfg.disc_replay_frac}")
     mb = B * T // n_mb  # this device's share of a minibatch
     expert = amp.expert_features(_library_of(env))
     feat_mean = jnp.asarray(expert.mean(0))
@@ -353,13 +364,18 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
     @partial(jax.jit, out_shardings=par.sharding(mesh))
     def init_envs(key):  # all envs, split over the devices
         s = v_reset(jax.random.split(key, B_all))
-        return s, jnp.repeat(norm_feat(s.info["amp_feat"])[:, None], W, axis=1)
+        win = jnp.repeat(norm_feat(s.info["amp_feat"])[:, None], W, axis=1)
+        if R:  # the replay starts filled with the start windows (valid samples of the start poses)
+            return s, {"win": win, "replay": jnp.repeat(win.reshape(B_all, 1, -1), R, axis=1)}
+        return s, win
 
     def policy_dist(pp, obs_n):
         return policy_net.apply(pp["mlp"], obs_n), pp["log_std"]
 
     def rollout(learner, env_state, hist, key):
         """All envs (the whole batch: XLA's partitioner splits it over the devices of the mesh)."""
+        replay = hist["replay"] if R else None
+        hist = hist["win"] if R else hist
         nb = hist.shape[0]
         k_pool, k_act = jax.random.split(key)
         pool = v_reset(jax.random.split(k_pool, nb))  # fresh starts for envs that finish in this rollout
@@ -395,6 +411,13 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
             return (s3, h3), tr
 
         (env_state, hist), traj = jax.lax.scan(one, (env_state, hist), jax.random.split(k_act, T))
+        if R:  # one window of this rollout per env (a random step) into its ring slot
+            rows_ = jnp.arange(nb)
+            tau = jax.random.randint(jax.random.fold_in(key, 7), (nb,), 0, T)
+            ok = traj["valid"][tau, rows_] > 0
+            slot = learner.iteration % R
+            new = jnp.where(ok[:, None], traj["amp"][tau, rows_], replay[:, slot])
+            hist = {"win": hist, "replay": replay.at[:, slot].set(new)}
         return env_state, hist, traj
 
     def gae(traj, reward):
@@ -434,7 +457,7 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
         return pg + cfg.value_coef * vl - cfg.entropy_coef * ent / D, {
             "policy_loss": pg, "value_loss": vl, "entropy": ent / D, "clip_frac": wmean(jnp.abs(ratio - 1) > cfg.clip_eps)}
 
-    def local_update(learner, traj, k_upd):
+    def local_update(learner, traj, k_upd, replay=None):
         """One device: its rollout shard (T, num_envs / D) through GAE and the minibatch epochs."""
         k_upd = par.device_key(k_upd)
         r_style = amp.style_reward(disc_net, learner.disc, traj["amp"]) if cfg.use_amp else jnp.zeros_like(traj["r_task"])
@@ -465,9 +488,16 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
                 if cfg.use_amp and not frozen:
                     e_idx = jax.random.choice(kk, starts, (mb,))
                     e_win = amp.windows(expert_norm, e_idx, W)
+                    pol, pol_w = batch["amp"], batch["valid"]
+                    if replay is not None:  # part of the policy side from earlier rollouts (this device's rows)
+                        flat_rep = replay.reshape(-1, replay.shape[-1])
+                        k_r, k_u = jax.random.split(jax.random.fold_in(kk, 3))
+                        use = jax.random.uniform(k_u, (mb,)) < cfg.disc_replay_frac
+                        old = flat_rep[jax.random.randint(k_r, (mb,), 0, flat_rep.shape[0])]
+                        pol, pol_w = jnp.where(use[:, None], old, pol), jnp.where(use, 1.0, pol_w)
+
                     def d_loss(dp):
-                        loss, m = amp.disc_loss(disc_net, dp, e_win, batch["amp"], cfg.disc_grad_penalty,
-                                                policy_weight=batch["valid"])
+                        loss, m = amp.disc_loss(disc_net, dp, e_win, pol, cfg.disc_grad_penalty, policy_weight=pol_w)
                         if skill:
                             el = amp.encoder_loss(disc_net, dp, batch["amp"], batch["z"], batch["valid"])
                             loss, m = loss + el, dict(m, enc_loss=el)
@@ -498,7 +528,10 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
         return learner, metrics
 
     rep, rows, steps_rows = par.P(), par.P(par.DATA), par.P(None, par.DATA)
-    update = par.data_parallel(local_update, mesh, (rep, steps_rows, rep), (rep, rep))
+    if R:
+        update = par.data_parallel(local_update, mesh, (rep, steps_rows, rep, rows), (rep, rep))
+    else:
+        update = par.data_parallel(local_update, mesh, (rep, steps_rows, rep), (rep, rep))
     on_mesh = lambda tree, spec: jax.lax.with_sharding_constraint(tree, par.sharding(mesh, spec))  # noqa: E731
 
     @jax.jit
@@ -509,7 +542,8 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
         # the MJX step crashes XLA's CPU compiler (jax 0.11.2), automatic partitioning does not.
         key, k_roll, k_upd = jax.random.split(learner.key, 3)
         env_state, hist, traj = rollout(learner, on_mesh(env_state, rows), on_mesh(hist, rows), k_roll)
-        learner, metrics = update(learner, on_mesh(traj, steps_rows), k_upd)
+        extra = (on_mesh(hist["replay"], rows),) if R else ()
+        learner, metrics = update(learner, on_mesh(traj, steps_rows), k_upd, *extra)
         learner = dataclasses.replace(learner, key=key)
         return learner, on_mesh(env_state, rows), on_mesh(hist, rows), metrics
     return Trainer(cfg, env, init, init_envs, iteration, policy_net, expert, mesh)
