@@ -69,7 +69,7 @@ def bench_size(n: int, graph, duration: float, max_plan: int, device, out_root: 
     n_plan = n if max_plan <= 0 else min(n, max_plan)
     texts = [INSTRUCTIONS[i % len(INSTRUCTIONS)] for i in range(n_plan)]
     with Clock() as plan_clock:
-        planned = plan_batch(texts, MAP, graph, 0, "offline", duration, None, lambda *_: None, list(range(n_plan)))
+        planned = plan_batch(texts, MAP, graph, 0, "offline", duration)
     plans = [p for p in planned if hasattr(p, "actors")]
     failed = n_plan - len(plans)
     plans = [plans[i % len(plans)] for i in range(n)]

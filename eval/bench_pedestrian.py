@@ -17,7 +17,6 @@ often the qvel clip acted.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -27,8 +26,6 @@ def timed_random_rollout(env, batch: int, steps: int):
     """(final state, compile s, run s) of one jitted scan of `steps` vmapped env steps (observation and
     reward included: the final state is returned) under small random actions, after two warm-up calls.
     Any env with reset(key) / step(state, a) / action_size works (ours, MuJoCo Playground's)."""
-    import time
-
     import jax
     import jax.numpy as jnp
 
@@ -128,14 +125,20 @@ def main(argv=None) -> int:
     else:
         runs = [lambda b=b, it=it: bench(b, args.steps, iterations=it or None)
                 for it in args.iterations for b in args.batches]
+    run_rows(runs, args.out)
+    return 0
+
+
+def run_rows(runs, out: str | None, line=json.dumps) -> list[dict]:
+    """Run each measurement, print one line per row (`line(row)`), write all rows as JSON to out."""
     rows = []
     for run in runs:
         rows.append(run())
-        print(json.dumps(rows[-1]), flush=True)
-    if args.out:
-        with open(args.out, "w") as f:
+        print(line(rows[-1]), flush=True)
+    if out:
+        with open(out, "w") as f:
             json.dump(rows, f, indent=1)
-    return 0
+    return rows
 
 
 if __name__ == "__main__":

@@ -14,7 +14,6 @@ bench_pedestrian.py to compare.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -51,16 +50,14 @@ def main(argv=None) -> int:
         import mujoco_playground  # noqa: F401
     except ImportError as e:
         raise SystemExit(f"bench_playground: MuJoCo Playground is not installed ({e}); see this script's docstring")
-    rows = []
-    for b in args.batches:
-        row = bench(b, args.steps, args.env, args.impl)
-        rows.append(row)
-        print(f"{row['env']} ({row['impl']}) batch {b:6d}: {row['env_steps_per_s'] / 1e3:9.1f} k env steps/s, "
-              f"{row['physics_steps_per_s'] / 1e6:6.3f} M physics steps/s, compile {row['compile_s']} s, "
-              f"non-finite {row['nonfinite_frac']:.4f}", flush=True)
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(rows, f, indent=1)
+    from bench_pedestrian import run_rows
+
+    def line(row):
+        return (f"{row['env']} ({row['impl']}) batch {row['batch']:6d}: {row['env_steps_per_s'] / 1e3:9.1f} k env "
+                f"steps/s, {row['physics_steps_per_s'] / 1e6:6.3f} M physics steps/s, compile {row['compile_s']} s, "
+                f"non-finite {row['nonfinite_frac']:.4f}")
+
+    run_rows([lambda b=b: bench(b, args.steps, args.env, args.impl) for b in args.batches], args.out, line)
     return 0
 
 

@@ -38,6 +38,9 @@ def headings(p: np.ndarray) -> np.ndarray:
 
 
 def wrap_angle(a):
+    """Angle(s) wrapped to [-pi, pi); a Python float for a scalar (the planner wraps ~50 k per scene)."""
+    if isinstance(a, (float, int)):
+        return (a + math.pi) % (2 * math.pi) - math.pi
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 

@@ -81,6 +81,7 @@ class LaneGraph:
         self.source = source
         self.traffic = traffic
         self.meta = dict(meta or {})
+        self._s_cum: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # lane id -> (centerline, arc length)
         self._index()
 
     # ------------------------------------------------------------------ build
@@ -275,10 +276,9 @@ class LaneGraph:
 
     def _arc_length(self, lane_id: str, centerline: np.ndarray) -> np.ndarray:
         """Cumulative arc length of a lane's centerline, cached while that array stays the lane's."""
-        cache = self.__dict__.setdefault("_s_cum", {})
-        hit = cache.get(lane_id)
+        hit = self._s_cum.get(lane_id)
         if hit is None or hit[0] is not centerline:
-            hit = cache[lane_id] = (centerline, geo.arc_length(centerline))
+            hit = self._s_cum[lane_id] = (centerline, geo.arc_length(centerline))
         return hit[1]
 
     def neighbor(self, lane_id: str, side: str) -> str | None:

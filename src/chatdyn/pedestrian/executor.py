@@ -28,6 +28,7 @@ import numpy as np
 
 from chatdyn import parallel as par
 from chatdyn.errors import ChatDynError, PlanError
+from chatdyn.pedestrian import features as Fe
 from chatdyn.pedestrian import humanoid as H
 from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv
 from chatdyn.rl import checkpoint, normalize
@@ -81,6 +82,13 @@ def make_actor(hidden: tuple[int, ...], action_size: int, low_key: tuple | None)
     return act
 
 
+def mlp_io(mlp_params) -> tuple[int, int]:
+    """(input, output) widths of a flax MLP's params."""
+    layers = mlp_params["params"]
+    names = sorted(layers, key=lambda n: int(n.split("_")[-1]))
+    return int(layers[names[0]]["kernel"].shape[0]), int(layers[names[-1]]["kernel"].shape[1])
+
+
 def hidden_sizes(mlp_params) -> tuple[int, ...]:
     """Hidden widths of a flax MLP's params (every Dense layer but the head)."""
     layers = mlp_params["params"]
@@ -130,11 +138,7 @@ def load_policy(path: str | Path) -> Policy:
     if cfg.get("hierarchy") == "high":
         if "low" not in raw:
             raise ChatDynError(f"{path}: a high-level policy without its low level ('low' is missing)")
-        lp = jax.tree_util.tree_map(jnp.asarray, raw["low"]["policy"])
-        first = lp["mlp"]["params"]
-        names = sorted(first, key=lambda n: int(n.split("_")[-1]))
-        low = latent.LowLevel(lp, _stats_from(raw["low"]["obs_stats"]), hidden_sizes(lp["mlp"]),
-                              int(cfg.get("latent_dim", 32)), int(first[names[-1]]["kernel"].shape[1]))
+        low = latent.low_level_from(raw["low"], cfg.get("latent_dim"), f"{path} (its low level)")
     return Policy(params, _stats_from(raw["obs_stats"]), _env_config_from(cfg), meta, low)
 
 
@@ -211,9 +215,7 @@ def _rollout_fn(env_config: EnvConfig, hidden: tuple[int, ...], n_frames: int, d
 
 def _check_policy(policy: Policy, env) -> None:
     """The policy's input/output widths against an env's (PedestrianEnv or native.NativeEnv)."""
-    first = policy.params["mlp"]["params"]
-    names = sorted(first, key=lambda n: int(n.split("_")[-1]))
-    n_in, n_out = int(first[names[0]]["kernel"].shape[0]), int(first[names[-1]]["kernel"].shape[1])
+    n_in, n_out = mlp_io(policy.params["mlp"])
     want_out = env.action_size if policy.low is None else policy.low.latent_dim
     if n_in != env.obs_size or n_out != want_out:
         raise ChatDynError(f"pedestrian policy maps {n_in} -> {n_out}, the env needs {env.obs_size} -> "
@@ -303,8 +305,7 @@ def track_pedestrians(plans: list[ScenePlan], params=None, key: jax.Array | None
     rec = rollout(policy, paths, key, devices, used)
     t1 = time.perf_counter()
     r4 = lambda x: np.round(np.asarray(x, np.float64), 4)  # noqa: E731
-    w, qx, qy, qz = np.moveaxis(np.asarray(rec["xquat"][:, :, 0], np.float64), -1, 0)
-    headings = np.arctan2(2 * (qx * qy + w * qz), 1 - 2 * (qy * qy + qz * qz))  # Fe.heading, on the host
+    headings = np.asarray(Fe.heading(jnp.asarray(rec["xquat"][:, :, 0])))  # pelvis yaw, all at once
     for j, (pi, a) in enumerate(jobs):
         m = len(times[j])
         xpos, xquat, qpos, qvel = rec["xpos"][j, :m], rec["xquat"][j, :m], rec["qpos"][j, :m], rec["qvel"][j, :m]

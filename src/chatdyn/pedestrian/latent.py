@@ -139,7 +139,6 @@ def skill_base_config(env_cfg):
 
 def load_low_level(path: str | Path) -> LowLevel:
     """A low-level weight file written by `train_pedestrian.py --hierarchy skill --export`."""
-    from chatdyn.pedestrian.executor import hidden_sizes
     from chatdyn.rl import checkpoint
 
     path = Path(path)
@@ -149,17 +148,21 @@ def load_low_level(path: str | Path) -> LowLevel:
     cfg = meta.get("config") or {}
     if cfg.get("hierarchy") != "skill" or "policy" not in raw or "obs_stats" not in raw:
         raise ChatDynError(f"{path}: not a low-level skill controller (train one with --hierarchy skill)")
+    return low_level_from(raw, cfg.get("latent_dim"), str(path))
+
+
+def low_level_from(raw: dict, latent_dim: int | None, where: str) -> LowLevel:
+    """A LowLevel from its stored form ({"policy", "obs_stats"[, "disc"]}: a skill export, or the "low"
+    entry of a high-level export); latent_dim None: read from the input width."""
+    from chatdyn.pedestrian.executor import _stats_from, hidden_sizes, mlp_io
+
     params = jax.tree_util.tree_map(jnp.asarray, raw["policy"])
-    st = raw["obs_stats"]
-    stats = normalize.RunningStats(jnp.asarray(st["count"]), jnp.asarray(st["mean"]), jnp.asarray(st["m2"]))
-    layers = params["mlp"]["params"]
-    names = sorted(layers, key=lambda n: int(n.split("_")[-1]))
-    n_in, n_out = int(layers[names[0]]["kernel"].shape[0]), int(layers[names[-1]]["kernel"].shape[1])
-    latent_dim = int(cfg.get("latent_dim", n_in - Fe.PROPRIO_SIZE))
+    n_in, n_out = mlp_io(params["mlp"])
+    latent_dim = int(n_in - Fe.PROPRIO_SIZE if latent_dim is None else latent_dim)
     if n_in != Fe.PROPRIO_SIZE + latent_dim:
-        raise ChatDynError(f"{path}: low-level input width {n_in} != proprioception {Fe.PROPRIO_SIZE} + latent {latent_dim}")
+        raise ChatDynError(f"{where}: low-level input width {n_in} != proprioception {Fe.PROPRIO_SIZE} + latent {latent_dim}")
     disc = jax.tree_util.tree_map(jnp.asarray, raw["disc"]) if "disc" in raw else None
-    return LowLevel(params, stats, hidden_sizes(params["mlp"]), latent_dim, n_out, disc)
+    return LowLevel(params, _stats_from(raw["obs_stats"]), hidden_sizes(params["mlp"]), latent_dim, n_out, disc)
 
 
 def low_level_payload(low: LowLevel) -> dict:
@@ -169,4 +172,4 @@ def low_level_payload(low: LowLevel) -> dict:
 
 
 __all__ = ["HIERARCHIES", "unit", "sample_z", "low_obs", "LowLevel", "compose_action", "SkillEnv", "HighLevelEnv",
-           "skill_base_config", "load_low_level", "low_level_payload"]
+           "skill_base_config", "load_low_level", "low_level_from", "low_level_payload"]

@@ -15,7 +15,6 @@ import numpy as np
 
 from chatdyn.errors import ChatDynError
 
-FPS = 30.0
 MAPS = ("procedural:intersection", "procedural:t_junction", "procedural:straight?lanes=2&length=120")
 INSTRUCTIONS = (
     "a man crosses the road",
@@ -33,9 +32,9 @@ INSTRUCTIONS = (
 
 def to_local(t: np.ndarray, x: np.ndarray, y: np.ndarray, heading0: float, path_len: int) -> np.ndarray:
     """A planned trajectory as a (path_len, 2) path at 30 Hz from the origin, initial heading along +x."""
-    n = int(np.floor((t[-1] - t[0]) * FPS + 1e-6)) + 1
-    tt = t[0] + np.arange(min(n, path_len)) / FPS
-    xy = np.stack([np.interp(tt, t, x), np.interp(tt, t, y)], axis=1) - np.array([x[0], y[0]])
+    from chatdyn.pedestrian.executor import resample_30hz  # the executor's own resampling of plans
+
+    xy = resample_30hz(np.asarray(t, np.float64), x, y)[1][:path_len] - np.array([x[0], y[0]])
     c, s = np.cos(-heading0), np.sin(-heading0)
     xy = xy @ np.array([[c, s], [-s, c]])
     if len(xy) < path_len:
@@ -59,8 +58,7 @@ def planner_paths(n: int, path_len: int, seed: int = 0, duration: float = 12.0, 
         for m, spec in enumerate(MAPS):
             texts = list(INSTRUCTIONS)
             base = seed + 1000 * (rounds * len(MAPS) + m)
-            plans = plan_batch(texts, spec, load_map(spec), base, "offline", duration, None, lambda *_: None,
-                               list(range(len(texts))), workers)
+            plans = plan_batch(texts, spec, load_map(spec), base, "offline", duration, workers=workers)
             for p in plans:
                 if isinstance(p, PlanFailure):
                     continue

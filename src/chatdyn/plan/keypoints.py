@@ -95,8 +95,7 @@ def _allowed(kind: str) -> tuple:
 def _pose(graph: LaneGraph, lane: str, s: float, sign: int, d_actor: float = 0.0):
     s = min(max(float(s), 0.0), float(graph.lanes[lane].length))  # scalar clamp: np.clip costs ~4 us a call
     xy, h = graph.to_xy(lane, s, d_actor * sign)
-    h = h if sign > 0 else h + math.pi
-    return np.asarray(xy, float), (h + math.pi) % (2 * math.pi) - math.pi
+    return np.asarray(xy, float), geo.wrap_angle(h if sign > 0 else h + math.pi)
 
 
 def cursor_at(graph: LaneGraph, lane: str, s: float, sign: int = 1, d: float = 0.0) -> Cursor:

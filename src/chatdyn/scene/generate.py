@@ -107,15 +107,29 @@ def _uses_server(llm) -> bool:
     return True  # an LLMConfig or a client object: let it see many requests at once
 
 
+def _cores() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def _in_processes(n_workers: int, initializer, initargs: tuple, calls: list[tuple], on_result) -> None:
+    """Run calls [(fn, *args)] in n_workers spawned processes (never a fork of the JAX process);
+    on_result(k, result) as each finishes, k its index in calls."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("spawn"), initializer=initializer,
+                             initargs=initargs) as pool:
+        futs = {pool.submit(*call): k for k, call in enumerate(calls)}
+        for f in as_completed(futs):
+            on_result(futs[f], f.result())
+
+
 def plan_workers(n_instructions: int) -> int:
     """Processes for offline planning: one below 32 instructions (a worker costs ~1-2 s to start), else
     one per core up to 16 (the offline planner is ~0.2-0.4 s of single-threaded Python per scene)."""
-    import os
-
-    if n_instructions < 32:
-        return 1
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    return max(1, min(16, cores))
+    return 1 if n_instructions < 32 else max(1, min(16, _cores()))
 
 
 def _plan_chunk(part: list[str], idx: list[int], map_spec: str, graph, seed: int, llm, duration: float,
@@ -144,10 +158,13 @@ def _plan_chunk_in_worker(part, idx, map_spec, seed, duration, config) -> list:
     return _plan_chunk(part, idx, map_spec, _PLANNER["graph"], seed, "offline", duration, config)
 
 
-def plan_batch(texts: list[str], map_spec: str, graph, seed: int, llm, duration: float, config,
-              progress: Progress, indices: list[int], workers: int | None = None) -> list:
-    """Plans in order. Offline planning of large batches runs in `workers` spawned processes (default
-    `plan_workers(n)`): the same plans as in one process, since each scene's seed is its index."""
+def plan_batch(texts: list[str], map_spec: str, graph, seed: int, llm, duration: float, config=None,
+               progress: Progress | None = None, indices: list[int] | None = None, workers: int | None = None) -> list:
+    """Plans in order; text k gets the seed seed + indices[k] (default indices 0..n-1). Offline planning
+    of large batches runs in `workers` spawned processes (default `plan_workers(n)`): the same plans
+    as in one process, since each scene's seed is its index."""
+    progress = progress or (lambda *_: None)
+    indices = list(range(len(texts))) if indices is None else indices
     server = _uses_server(llm)
     chunk = LLM_CHUNK if server else OFFLINE_CHUNK
     parts = [(texts[a:a + chunk], indices[a:a + chunk]) for a in range(0, len(texts), chunk)]
@@ -159,19 +176,15 @@ def plan_batch(texts: list[str], map_spec: str, graph, seed: int, llm, duration:
             out += _plan_chunk(part, idx, map_spec, graph, seed, llm, duration, config)
             progress("plan", len(out), len(texts))
         return out
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
     done: list = [None] * len(parts)
-    count = 0
-    with ProcessPoolExecutor(min(n_workers, len(parts)), mp_context=mp.get_context("spawn"),
-                             initializer=_init_planner, initargs=(graph,)) as pool:
-        futs = {pool.submit(_plan_chunk_in_worker, part, idx, map_spec, seed, duration, config): k
-                for k, (part, idx) in enumerate(parts)}
-        for f in as_completed(futs):
-            done[futs[f]] = f.result()
-            count += len(done[futs[f]])
-            progress("plan", count, len(texts))
+
+    def finished(k, plans):
+        done[k] = plans
+        progress("plan", sum(len(d) for d in done if d is not None), len(texts))
+
+    _in_processes(min(n_workers, len(parts)), _init_planner, (graph,),
+                  [(_plan_chunk_in_worker, part, idx, map_spec, seed, duration, config) for part, idx in parts],
+                  finished)
     return [p for part in done for p in part]
 
 
@@ -290,10 +303,7 @@ def export_workers(n_scenes: int) -> int:
     """Processes for writing n scenes: one per 32 scenes, up to one per core and 16. A spawned worker
     costs seconds to start (it imports the caller's modules; with 16 at once on the H100 host 64
     scenes took 18 s to write, 1024 took 27 s) and a scene with pedestrians ~0.1-0.4 s to write."""
-    import os
-
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    return max(1, min(16, cores, n_scenes // 32))
+    return max(1, min(16, _cores(), n_scenes // 32))
 
 
 def write_results(run: GenerateRun, out_dir: str | Path, *, video: bool = True, viewer: bool = True,
@@ -323,24 +333,20 @@ def write_results(run: GenerateRun, out_dir: str | Path, *, video: bool = True, 
     init = (map_bytes, run.graph if video else None, video, viewer, video_fps)
     done = len(run.results) - len(jobs)
     progress("export", done, len(run.results))
+    count = [done]
+
+    def finished(j, paths):
+        k, r, d = jobs[j]
+        written[k] = {"index": r.index, "dir": str(d), "paths": paths}
+        count[0] += 1
+        progress("export", count[0], len(run.results))
+
     if n_workers == 1:
         _init_writer(*init)
-        for k, r, d in jobs:
-            written[k] = {"index": r.index, "dir": str(d), "paths": _write_one(r.scene, d)}
-            done += 1
-            progress("export", done, len(run.results))
+        for j, (_, r, d) in enumerate(jobs):
+            finished(j, _write_one(r.scene, d))
     else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("spawn"), initializer=_init_writer,
-                                 initargs=init) as pool:
-            futs = {pool.submit(_write_one, r.scene, d): (k, r, d) for k, r, d in jobs}
-            for f in as_completed(futs):
-                k, r, d = futs[f]
-                written[k] = {"index": r.index, "dir": str(d), "paths": f.result()}
-                done += 1
-                progress("export", done, len(run.results))
+        _in_processes(n_workers, _init_writer, init, [(_write_one, r.scene, d) for _, r, d in jobs], finished)
     save_json({"map": run.map, "scenes": [dict(r.summary(), dir=w["dir"]) for r, w in zip(run.results, written)],
                "pedestrians_executed": run.pedestrians_executed, "pedestrian_reason": run.pedestrian_reason,
                "seconds": {k: round(v, 4) for k, v in run.seconds.items()}}, out / "summary.json")
