@@ -66,11 +66,14 @@ def main(argv=None) -> int:
     import jax
 
     from chatdyn import parallel as par
+    from chatdyn.compile_cache import enable_compile_cache
     from chatdyn.errors import ChatDynError
     from chatdyn.pedestrian import ppo
     from chatdyn.rl import checkpoint
 
     par.init_distributed(args.distributed or None)
+    # a resumed call on a warm machine loads the ~1 min training-step compile from disk
+    enable_compile_cache()
     try:
         devices = par.devices(args.devices)
     except ChatDynError as e:

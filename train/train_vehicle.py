@@ -30,6 +30,7 @@ from pathlib import Path
 import jax
 
 from chatdyn import parallel as par
+from chatdyn.compile_cache import enable_compile_cache
 from chatdyn.errors import ChatDynError
 from chatdyn.vehicle import env as E
 from chatdyn.vehicle import td3
@@ -78,6 +79,7 @@ def main(argv=None) -> int:
     ap.add_argument("--distributed", action="store_true", help="join a multi-host run (jax.distributed) first")
     args = ap.parse_args(argv)
     par.init_distributed(args.distributed or None)
+    enable_compile_cache()  # resumed calls load the training-chunk compile from disk
 
     names = [v for v in args.variants.split(",") if v] if args.variants else [args.variant]
     configs = {v: build_config(args.config, v, args.iterations, pad_history=len(names) > 1) for v in names}

@@ -3,7 +3,7 @@
 A fresh `chatdyn generate` on a GPU spends ~50 s compiling the batched MJX pedestrian rollout (and a
 few seconds for the vehicle one) before it simulates anything; with JAX's persistent cache a later
 process with the same shapes loads the executable instead (measured on this CPU: a cold MJX rollout
-37 s -> 8 s). `chatdyn generate`, `track` and `demo` turn it on; library users call
+37 s -> 8 s). `chatdyn generate`, `track`, `demo` and the train/ scripts turn it on; library users call
 `enable_compile_cache()` themselves.
 
 CHATDYN_COMPILE_CACHE: a folder (default ~/.cache/chatdyn/xla, or $XDG_CACHE_HOME/chatdyn/xla), or
