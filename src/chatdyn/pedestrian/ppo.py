@@ -126,6 +126,24 @@ def reward_weights(cfg: TrainConfig, iteration) -> tuple[jax.Array, float]:
     return cfg.w_task * ramp, cfg.w_amp
 
 
+def compute_gae(reward, value, v_next, done, trunc, gamma: float, lam: float):
+    """Advantages and returns (T, B) of a rollout whose envs reset when `done`.
+
+    Unlike Brax's `ppo.losses.compute_gae` (tested equal where no episode is cut by the time
+    limit), a truncated step is bootstrapped from v_next, the value of the state the env reached
+    before its reset, instead of being dropped (its reward is real; only the episode was cut)."""
+    terminal = done * (1.0 - trunc)
+    delta = reward + gamma * (1.0 - terminal) * v_next - value
+
+    def back(adv, x):
+        d, dn = x
+        adv = d + gamma * lam * (1.0 - dn) * adv
+        return adv, adv
+
+    _, adv = jax.lax.scan(back, jnp.zeros_like(value[0]), (delta, done), reverse=True)
+    return adv, adv + value
+
+
 def _gauss_logp(mean, log_std, x):
     return jnp.sum(-0.5 * ((x - mean) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * jnp.log(2 * jnp.pi), axis=-1)
 
@@ -421,16 +439,7 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
         return env_state, hist, traj
 
     def gae(traj, reward):
-        terminal = traj["done"] * (1.0 - traj["trunc"])
-        delta = reward + cfg.gamma * (1.0 - terminal) * traj["v_next"] - traj["value"]
-
-        def back(adv, x):
-            d, done = x
-            adv = d + cfg.gamma * cfg.gae_lambda * (1.0 - done) * adv
-            return adv, adv
-
-        _, adv = jax.lax.scan(back, jnp.zeros(B), (delta, traj["done"]), reverse=True)
-        return adv, adv + traj["value"]
+        return compute_gae(reward, traj["value"], traj["v_next"], traj["done"], traj["trunc"], cfg.gamma, cfg.gae_lambda)
 
     def minibatch_norm(batch):
         """Valid count and advantage moments of the whole minibatch (all devices' shares)."""

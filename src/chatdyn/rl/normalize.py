@@ -1,7 +1,9 @@
 """Running mean/variance of observations (pure: every update returns new statistics).
 
 Parallel (Chan et al.) merge of batch moments, so a batch of any size updates the statistics
-exactly as if its samples had been seen one by one.
+exactly as if its samples had been seen one by one. Brax's `acme.running_statistics` computes the
+same moments (tests/test_rl_brax_reference.py checks it); ours keeps a float count and no derived
+std field, which is the layout of every checkpoint and shipped weight file.
 """
 
 from __future__ import annotations

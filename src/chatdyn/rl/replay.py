@@ -1,6 +1,9 @@
 """Device-resident uniform replay buffer: a dict of fixed-capacity arrays written circularly.
 
 Pure functions on a pytree, so it lives inside jitted, scanned training loops (and checkpoints).
+Brax's UniformSamplingQueue is the same ring over one flattened array; this one keeps named columns
+and plain row pointers, which TD3 divides over a device mesh (td3.local_buffer) and vmaps over
+ablation variants.
 """
 
 from __future__ import annotations
