@@ -125,9 +125,9 @@ def main(argv=None) -> int:
     print(f"done: iteration {int(learner.iteration)} after {time.time() - t0:.0f} s on {jax.devices()[0]}", flush=True)
     if args.export and jax.process_index() == 0:
         from chatdyn.pedestrian import latent
+        from chatdyn.rl import normalize
 
-        s = learner.obs_stats
-        payload = {"policy": learner.policy, "obs_stats": {"count": s.count, "mean": s.mean, "m2": s.m2}}
+        payload = {"policy": learner.policy, "obs_stats": normalize.to_stored(learner.obs_stats)}
         if cfg.hierarchy == "high":  # self-contained: the executor needs the frozen low level too
             payload["low"] = latent.low_level_payload(trainer.env.low)
         if cfg.hierarchy == "skill":  # the high level's style critic (frozen there)

@@ -101,12 +101,6 @@ def _env_config_from(cfg: dict) -> EnvConfig:
     return EnvConfig(**{k: v for k, v in env.items() if k in EnvConfig.__dataclass_fields__})
 
 
-def _stats_from(raw) -> normalize.RunningStats:
-    if isinstance(raw, normalize.RunningStats):
-        return raw
-    return normalize.RunningStats(jnp.asarray(raw["count"]), jnp.asarray(raw["mean"]), jnp.asarray(raw["m2"]))
-
-
 def load_policy(path: str | Path) -> Policy:
     """A weight file written by train_pedestrian.py --export, or a full training checkpoint."""
     path = Path(path)
@@ -139,7 +133,7 @@ def load_policy(path: str | Path) -> Policy:
         if "low" not in raw:
             raise ChatDynError(f"{path}: a high-level policy without its low level ('low' is missing)")
         low = latent.low_level_from(raw["low"], cfg.get("latent_dim"), f"{path} (its low level)")
-    return Policy(params, _stats_from(raw["obs_stats"]), _env_config_from(cfg), meta, low)
+    return Policy(params, normalize.from_stored(raw["obs_stats"]), _env_config_from(cfg), meta, low)
 
 
 def _refuse_skill(path, cfg: dict) -> None:
@@ -154,7 +148,7 @@ def as_policy(params, env_config: EnvConfig | None = None) -> Policy:
         return params if env_config is None else dataclasses.replace(params, env_config=env_config)
     if not isinstance(params, dict) or "policy" not in params or "obs_stats" not in params:
         raise ChatDynError("pedestrian params: expected a Policy or a dict with 'policy' and 'obs_stats'")
-    return Policy(params["policy"], _stats_from(params["obs_stats"]), env_config or EnvConfig())
+    return Policy(params["policy"], normalize.from_stored(params["obs_stats"]), env_config or EnvConfig())
 
 
 def _find_policy(params, weights) -> Policy:

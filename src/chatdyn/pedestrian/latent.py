@@ -154,7 +154,7 @@ def load_low_level(path: str | Path) -> LowLevel:
 def low_level_from(raw: dict, latent_dim: int | None, where: str) -> LowLevel:
     """A LowLevel from its stored form ({"policy", "obs_stats"[, "disc"]}: a skill export, or the "low"
     entry of a high-level export); latent_dim None: read from the input width."""
-    from chatdyn.pedestrian.executor import _stats_from, hidden_sizes, mlp_io
+    from chatdyn.pedestrian.executor import hidden_sizes, mlp_io
 
     params = jax.tree_util.tree_map(jnp.asarray, raw["policy"])
     n_in, n_out = mlp_io(params["mlp"])
@@ -162,13 +162,12 @@ def low_level_from(raw: dict, latent_dim: int | None, where: str) -> LowLevel:
     if n_in != Fe.PROPRIO_SIZE + latent_dim:
         raise ChatDynError(f"{where}: low-level input width {n_in} != proprioception {Fe.PROPRIO_SIZE} + latent {latent_dim}")
     disc = jax.tree_util.tree_map(jnp.asarray, raw["disc"]) if "disc" in raw else None
-    return LowLevel(params, _stats_from(raw["obs_stats"]), hidden_sizes(params["mlp"]), latent_dim, n_out, disc)
+    return LowLevel(params, normalize.from_stored(raw["obs_stats"]), hidden_sizes(params["mlp"]), latent_dim, n_out, disc)
 
 
 def low_level_payload(low: LowLevel) -> dict:
     """The low level as stored inside a high-level weight file (self-contained for the executor)."""
-    s = low.obs_stats
-    return {"policy": low.params, "obs_stats": {"count": s.count, "mean": s.mean, "m2": s.m2}}
+    return {"policy": low.params, "obs_stats": normalize.to_stored(low.obs_stats)}
 
 
 __all__ = ["HIERARCHIES", "unit", "sample_z", "low_obs", "LowLevel", "compose_action", "SkillEnv", "HighLevelEnv",

@@ -383,18 +383,17 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
     def init_envs(key):  # all envs, split over the devices
         s = v_reset(jax.random.split(key, B_all))
         win = jnp.repeat(norm_feat(s.info["amp_feat"])[:, None], W, axis=1)
+        hist = {"win": win}  # AMP windows; with R, also the replay ring
         if R:  # the replay starts filled with the start windows (valid samples of the start poses)
-            return s, {"win": win, "replay": jnp.repeat(win.reshape(B_all, 1, -1), R, axis=1)}
-        return s, win
+            hist["replay"] = jnp.repeat(win.reshape(B_all, 1, -1), R, axis=1)
+        return s, hist
 
     def policy_dist(pp, obs_n):
         return policy_net.apply(pp["mlp"], obs_n), pp["log_std"]
 
     def rollout(learner, env_state, hist, key):
         """All envs (the whole batch: XLA's partitioner splits it over the devices of the mesh)."""
-        replay = hist["replay"] if R else None
-        hist = hist["win"] if R else hist
-        nb = hist.shape[0]
+        nb = hist["win"].shape[0]
         k_pool, k_act = jax.random.split(key)
         pool = v_reset(jax.random.split(k_pool, nb))  # fresh starts for envs that finish in this rollout
         pool_hist = jnp.repeat(norm_feat(pool.info["amp_feat"])[:, None], W, axis=1)
@@ -428,14 +427,16 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
             h3 = pick(h2, pool_hist)
             return (s3, h3), tr
 
-        (env_state, hist), traj = jax.lax.scan(one, (env_state, hist), jax.random.split(k_act, T))
+        (env_state, win), traj = jax.lax.scan(one, (env_state, hist["win"]), jax.random.split(k_act, T))
+        hist = dict(hist, win=win)
         if R:  # one window of this rollout per env (a random step) into its ring slot
             rows_ = jnp.arange(nb)
             tau = jax.random.randint(jax.random.fold_in(key, 7), (nb,), 0, T)
             ok = traj["valid"][tau, rows_] > 0
             slot = learner.iteration % R
+            replay = hist["replay"]
             new = jnp.where(ok[:, None], traj["amp"][tau, rows_], replay[:, slot])
-            hist = {"win": hist, "replay": replay.at[:, slot].set(new)}
+            hist["replay"] = replay.at[:, slot].set(new)
         return env_state, hist, traj
 
     def gae(traj, reward):
@@ -537,10 +538,8 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
         return learner, metrics
 
     rep, rows, steps_rows = par.P(), par.P(par.DATA), par.P(None, par.DATA)
-    if R:
-        update = par.data_parallel(local_update, mesh, (rep, steps_rows, rep, rows), (rep, rep))
-    else:
-        update = par.data_parallel(local_update, mesh, (rep, steps_rows, rep), (rep, rep))
+    # with R the replay ring goes in too, each device its own envs' rows
+    update = par.data_parallel(local_update, mesh, (rep, steps_rows, rep) + ((rows,) if R else ()), (rep, rep))
     on_mesh = lambda tree, spec: jax.lax.with_sharding_constraint(tree, par.sharding(mesh, spec))  # noqa: E731
 
     @jax.jit

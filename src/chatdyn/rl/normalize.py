@@ -30,6 +30,18 @@ class RunningStats:
         return jnp.sqrt(self.var)
 
 
+def to_stored(stats: RunningStats) -> dict:
+    """The form weight files keep: {"count", "mean", "m2"}."""
+    return {"count": stats.count, "mean": stats.mean, "m2": stats.m2}
+
+
+def from_stored(raw) -> RunningStats:
+    """RunningStats from a weight file's {"count", "mean", "m2"} (RunningStats pass through)."""
+    if isinstance(raw, RunningStats):
+        return raw
+    return RunningStats(jnp.asarray(raw["count"]), jnp.asarray(raw["mean"]), jnp.asarray(raw["m2"]))
+
+
 def init(shape: int | tuple[int, ...], dtype=jnp.float32) -> RunningStats:
     shape = (shape,) if isinstance(shape, int) else tuple(shape)
     return RunningStats(count=jnp.zeros((), dtype), mean=jnp.zeros(shape, dtype), m2=jnp.zeros(shape, dtype))

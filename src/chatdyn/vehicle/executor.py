@@ -35,15 +35,13 @@ FRAME_BUCKETS = (64, 128, 256, 512, 1024, 2048, 4096)
 def load_policy(path: str | Path = WEIGHTS) -> tuple[dict, dict]:
     """(params {"actor", "stats"}, meta) of a shipped weight file (msgpack + meta, no pickle)."""
     raw, meta = ckpt.load_params(path)
-    s = raw["stats"]
-    stats = normalize.RunningStats(jnp.asarray(s["count"]), jnp.asarray(s["mean"]), jnp.asarray(s["m2"]))
+    stats = normalize.from_stored(raw["stats"])
     actor = jax.tree.map(jnp.asarray, raw["actor"])
     return {"actor": actor, "stats": stats}, meta
 
 
 def save_policy(path: str | Path, params: dict, meta: dict) -> Path:
-    st = params["stats"]
-    flat = {"actor": params["actor"], "stats": {"count": st.count, "mean": st.mean, "m2": st.m2}}
+    flat = {"actor": params["actor"], "stats": normalize.to_stored(params["stats"])}
     return ckpt.save_params(path, flat, meta)
 
 
