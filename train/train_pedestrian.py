@@ -69,7 +69,7 @@ def main(argv=None) -> int:
     from chatdyn.compile_cache import enable_compile_cache
     from chatdyn.errors import ChatDynError
     from chatdyn.pedestrian import ppo
-    from chatdyn.rl import checkpoint
+    from chatdyn.rl import checkpoint, normalize
 
     par.init_distributed(args.distributed or None)
     # a resumed call on a warm machine loads the ~1 min training-step compile from disk
@@ -125,7 +125,6 @@ def main(argv=None) -> int:
     print(f"done: iteration {int(learner.iteration)} after {time.time() - t0:.0f} s on {jax.devices()[0]}", flush=True)
     if args.export and jax.process_index() == 0:
         from chatdyn.pedestrian import latent
-        from chatdyn.rl import normalize
 
         payload = {"policy": learner.policy, "obs_stats": normalize.to_stored(learner.obs_stats)}
         if cfg.hierarchy == "high":  # self-contained: the executor needs the frozen low level too
