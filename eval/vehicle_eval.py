@@ -27,6 +27,7 @@ import numpy as np
 from chatdyn.vehicle import dynamics as dyn
 from chatdyn.vehicle import env as E
 from chatdyn.vehicle import executor as X
+from chatdyn.vehicle.metrics import feasibility
 from chatdyn.vehicle.references import Obstacles, add_noise, no_obstacles, random_obstacles, reference_set
 
 SPEEDS = (0, 5, 10, 20)
@@ -37,6 +38,10 @@ PAPER = {  # (pos, vel) at 0 / 5 / 10 / 20 m/s, from the issue
 }
 PAPER_NOISE = {0.0: (0.077, 0.054), 0.01: (0.079, 0.058), 0.03: (0.082, 0.060)}
 HORIZON = 100
+# Shares "over the lateral-acceleration limit" count steps above 1.05 x the limit: the position-based
+# measure mixes two steps' speeds, a few per cent at most for a vehicle at the limit (tested in
+# tests/test_vehicle_env.py); a plan's bends beyond grip exceed it by multiples.
+LAT_TOL = 1.05
 CLASSICAL = ("pure_pursuit", "stanley", "lqr", "ilqr", "mpc")
 LEARNED = ("ours", "xu", "no_filter", "direct", "no_history", "v1_obs")
 
@@ -83,25 +88,6 @@ def errors(frames, refs=None):
     xy = jnp.stack([frames["x"], frames["y"]], -1)
     return (float(jnp.mean(jnp.linalg.norm(xy - refs.xy, axis=-1)[:, 1:])),
             float(jnp.mean(jnp.abs(frames["speed"] - refs.speed)[:, 1:])))
-
-
-def feasibility(x, y, heading, speed, dt=0.1):
-    """Max curvature, lateral acceleration, heading-vs-velocity slip and steering demand of tracks."""
-    x, y, heading, speed = (np.asarray(a, np.float64) for a in (x, y, heading, speed))
-    dx, dy = np.diff(x, axis=1), np.diff(y, axis=1)
-    ds = np.hypot(dx, dy)
-    moving = ds > 0.2  # below 2 m/s the direction of motion is too noisy to judge
-    course = np.unwrap(np.arctan2(dy, dx), axis=1)
-    dcourse = np.diff(course, axis=1)
-    ds_mid = 0.5 * (ds[:, 1:] + ds[:, :-1])
-    ok = moving[:, 1:] & moving[:, :-1]
-    kappa = np.where(ok, np.abs(dcourse) / np.maximum(ds_mid, 1e-6), 0.0)
-    v_mid = 0.5 * (speed[:, 1:-1] + speed[:, 2:])
-    lat = np.where(ok, v_mid * np.abs(dcourse) / dt, 0.0)
-    slip = np.where(moving, np.abs((heading[:, 1:] - np.arctan2(dy, dx) + np.pi) % (2 * np.pi) - np.pi), 0.0)
-    return {"max_curvature": float(np.max(kappa)), "p99_curvature": float(np.percentile(kappa[ok], 99)),
-            "max_lat_accel": float(np.max(lat)), "p99_lat_accel": float(np.percentile(lat[ok], 99)),
-            "max_slip": float(np.max(slip)), "curv": kappa, "lat": lat, "ok": ok}
 
 
 def throughput(name, pols, refs, repeats=3):
@@ -186,8 +172,25 @@ def main(argv=None) -> int:
     for k, f in outs.items():
         feas[k] = {m: f[m] for m in ("max_curvature", "p99_curvature", "max_lat_accel", "p99_lat_accel", "max_slip")}
         feas[k]["share_over_curvature"] = float(np.mean(f["curv"][f["ok"]] > kappa_max * 1.01))
-        feas[k]["share_over_lat_accel"] = float(np.mean(f["lat"][f["ok"]] > lim.max_lat_accel))
+        feas[k]["share_over_lat_accel"] = float(np.mean(f["lat"][f["ok"]] > LAT_TOL * lim.max_lat_accel))
     res["feasibility"] = feas
+
+    # 4b. beyond grip: plans whose speeds ignore the bends (no curve speed cap), v0 = 10 and 20
+    stress = {"plan": {}}
+    for v in (10, 20):
+        refs_u = reference_set(92_000 + v, args.n, HORIZON, v0=float(v), min_len=HORIZON, uncapped_share=1.0)
+        pf = feasibility(np.asarray(refs_u.xy[..., 0]), np.asarray(refs_u.xy[..., 1]), np.asarray(refs_u.heading),
+                         np.asarray(refs_u.speed))
+        stress["plan"][str(v)] = {"p99_lat_accel": pf["p99_lat_accel"],
+                                  "share_over_lat_accel": float(np.mean(pf["lat"][pf["ok"]] > LAT_TOL * lim.max_lat_accel))}
+        for name in [n for n in ("ours", "mpc", "pure_pursuit") if n in names]:
+            fr = jax.device_get(run(name, pols, refs_u))
+            ff = feasibility(fr["x"], fr["y"], fr["heading"], fr["speed"])
+            pos, vel = errors(fr)
+            stress.setdefault(name, {})[str(v)] = {
+                "pos": pos, "vel": vel, "p99_lat_accel": ff["p99_lat_accel"],
+                "share_over_lat_accel": float(np.mean(ff["lat"][ff["ok"]] > LAT_TOL * lim.max_lat_accel))}
+    res["beyond_grip"] = stress
 
     # 5. obstacles beside the path (v0 = 10): tracking error and min clearance, with / without the obstacles
     refs = sets[10]
@@ -268,12 +271,23 @@ def render(res, table) -> str:
     L += ["", "## Feasibility (all speeds pooled)", "",
           f"Limits: curvature {f['limits']['max_curvature']:.3f} 1/m, lateral acceleration {f['limits']['max_lat_accel']} m/s², "
           f"slip {f['limits']['max_slip']:.3f} rad.", "",
-          "| track | max κ | p99 κ | share κ>limit | max a_lat | p99 a_lat | share a_lat>limit | max slip |", "|---|---|---|---|---|---|---|---|"]
+          "| track | max κ | p99 κ | share κ>limit | max a_lat | p99 a_lat | share a_lat>1.05 limit | max slip |", "|---|---|---|---|---|---|---|---|"]
     for k, d in f.items():
         if k == "limits":
             continue
         L.append(f"| {k} | {d['max_curvature']:.3f} | {d['p99_curvature']:.3f} | {d['share_over_curvature']:.4f} | "
                  f"{d['max_lat_accel']:.2f} | {d['p99_lat_accel']:.2f} | {d['share_over_lat_accel']:.4f} | {d['max_slip']:.3f} |")
+    if "beyond_grip" in res:
+        g = res["beyond_grip"]
+        L += ["", "## Beyond grip: plans whose speeds ignore the bends", "",
+              "The same kind of keypoint paths timed without the planner's curve speed cap, so their bends "
+              "ask for more lateral acceleration than the tyres give; cells: pos/vel error, p99 lateral "
+              "acceleration (m/s²), share of steps over 1.05 x the limit.", "",
+              "| track | v0 = 10 m/s | v0 = 20 m/s |", "|---|---|---|"]
+        for k, d in g.items():
+            cell = lambda e: (f"{e['pos']:.3f}/{e['vel']:.3f}, " if "pos" in e else "") + \
+                f"{e['p99_lat_accel']:.1f}, {e['share_over_lat_accel']:.3f}"  # noqa: E731
+            L.append(f"| {k} | {cell(d['10'])} | {cell(d['20'])} |")
     L += ["", "## Obstacles beside the path (4 per scene, v0 = 10 m/s)", "",
           "| method | pos err with | min clearance with | mean min clearance with | pos err without | min clearance without | mean min clearance without |",
           "|---|---|---|---|---|---|---|"]

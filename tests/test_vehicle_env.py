@@ -7,6 +7,7 @@ from chatdyn.rl import replay
 from chatdyn.schema import Trajectory
 from chatdyn.vehicle import dynamics as dyn
 from chatdyn.vehicle import env as E
+from chatdyn.vehicle.metrics import feasibility
 from chatdyn.vehicle.references import Obstacles, pad_trajectory, reference_set, stack
 
 LIM = dyn.Limits()
@@ -32,10 +33,44 @@ def test_bicycle_straight_and_turning():
 
 
 def test_params_are_state_and_vmappable():
-    states = jax.vmap(lambda p: dyn.make_state(0, 0, 0, 10.0, 0.3, p))(jnp.asarray([dyn.CAR, dyn.TRUCK]))
+    # 4 m/s: slow enough that grip does not cap the steering of either vehicle
+    states = jax.vmap(lambda p: dyn.make_state(0, 0, 0, 4.0, 0.3, p))(jnp.asarray([dyn.CAR, dyn.TRUCK]))
     out, _ = jax.vmap(lambda s: dyn.step(s, 0.3, 0.0, LIM))(states)
     # the longer wheelbase turns less for the same steering angle
     assert float(out.phi[0]) > float(out.phi[1]) > 0
+
+
+def _lat_accel(xs, ys, vs, dt=0.1):
+    """Per-step lateral acceleration of tracks as vehicle_eval judges it (0 where not moving)."""
+    xs, ys, vs = (np.atleast_2d(np.asarray(a, np.float64)) for a in (xs, ys, vs))
+    return feasibility(xs, ys, np.zeros_like(xs), vs, dt)["lat"].ravel()
+
+
+@pytest.mark.parametrize("v0,accel", [(20.0, 0.0), (12.0, 3.0), (25.0, -6.0)])
+def test_grip_bounds_lateral_acceleration(v0, accel):
+    """Full steering at speed: the path turns no faster than grip allows; without the bound it does."""
+    def drive(lim):
+        s, xs, ys, vs = dyn.make_state(0, 0, 0, v0), [0.0], [0.0], [v0]
+        for _ in range(30):
+            s, _ = dyn.step(s, LIM.max_steer, accel, lim)
+            xs.append(float(s.x)); ys.append(float(s.y)); vs.append(float(s.v))
+        return _lat_accel(xs, ys, vs, lim.dt)
+
+    bounded = drive(LIM)
+    # 5 %: the position-based measure mixes two steps' speeds (braking hard: one step's yaw is taken
+    # at the boundary speed where it ran at the step's mean)
+    assert bounded.max() <= LIM.max_lat_accel * 1.05
+    assert bounded.max() >= 0.8 * LIM.max_lat_accel  # the bound binds, it does not forbid turning
+    free = drive(dyn.Limits(max_lat_accel=0.0))
+    assert free.max() > 2 * LIM.max_lat_accel
+
+
+def test_grip_steer_bound_is_steady_cornering():
+    for v in (5.0, 10.0, 20.0):
+        d = dyn.grip_steer_bound(jnp.float32(v), jnp.asarray(dyn.CAR), LIM)
+        beta = float(dyn.slip_angle(d, jnp.asarray(dyn.CAR)))
+        lat = v * v * np.sin(beta) / dyn.CAR[3]
+        assert lat == pytest.approx(LIM.max_lat_accel, rel=1e-3) or float(d) == pytest.approx(LIM.max_steer)
 
 
 def test_reference_padding():
@@ -45,6 +80,24 @@ def test_reference_padding():
     refs = reference_set(3, 4, 64)
     assert refs.xy.shape == (4, 64, 2) and np.all(np.asarray(refs.length) <= 64)
     assert np.all(np.asarray(refs.speed) >= 0) and np.all(np.asarray(refs.speed) <= 25.5)
+
+
+def test_references_slow_for_bends_unless_uncapped():
+    """Held-out references are timed the planner's way (curve speed cap); an uncapped share is not."""
+    from chatdyn.plan.curves import VEHICLE_LATERAL_ACCEL
+
+    def lat(refs):
+        out = []
+        for i in range(refs.xy.shape[0]):
+            n = int(refs.length[i])
+            xy, v = np.asarray(refs.xy[i, :n], np.float64), np.asarray(refs.speed[i, :n], np.float64)
+            out.append(_lat_accel(xy[:, 0], xy[:, 1], v))
+        return np.concatenate(out)
+
+    capped = lat(reference_set(11, 24, 100, v0=15.0))
+    uncapped = lat(reference_set(11, 24, 100, v0=15.0, uncapped_share=1.0))
+    assert np.percentile(capped, 99) < 3 * VEHICLE_LATERAL_ACCEL  # kinks remain, curves do not
+    assert np.percentile(uncapped, 99) > 2 * np.percentile(capped, 99)
 
 
 @pytest.fixture(scope="module")

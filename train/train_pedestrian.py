@@ -33,6 +33,23 @@ import time
 from pathlib import Path
 
 
+def env_overrides(env_cfg, items: list[str]):
+    """EnvConfig with FIELD=VALUE overrides, each value parsed as its field's type."""
+    fields = {f.name: f for f in dataclasses.fields(env_cfg)}
+    changes = {}
+    for item in items:
+        name, sep, raw = item.partition("=")
+        if not sep or name not in fields:
+            raise ValueError(f"{item!r} is not FIELD=VALUE with FIELD one of {', '.join(sorted(fields))}")
+        kind = type(getattr(env_cfg, name))
+        try:
+            value = {"True": True, "False": False}[raw] if kind is bool else kind(raw)
+        except (KeyError, ValueError):
+            raise ValueError(f"{name}={raw!r} is not a valid {kind.__name__}") from None
+        changes[name] = value
+    return dataclasses.replace(env_cfg, **changes)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="PPO + AMP pedestrian training (resumable)")
     ap.add_argument("--config", choices=["tiny", "full", "paper"], default="tiny")
@@ -53,6 +70,9 @@ def main(argv=None) -> int:
                          "full default 256, a quarter of the episodes)")
     ap.add_argument("--disc-replay", type=int, default=None,
                     help="AMP replay: past policy windows kept per env for the discriminator (0 = off, default)")
+    ap.add_argument("--env", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override an EnvConfig field, e.g. --env max_deviation=3.0 (repeatable; a resumed run "
+                         "takes the new value)")
     ap.add_argument("--log", type=Path, default=None, help="append one JSON line per iteration")
     ap.add_argument("--export", type=Path, default=None, help="write the policy weights (msgpack) at the end")
     ap.add_argument("--keep", type=int, default=2, help="checkpoints kept in --ckpt")
@@ -94,6 +114,11 @@ def main(argv=None) -> int:
         if args.plan_paths < 0:
             ap.error("--plan-paths must be >= 0")
         cfg = dataclasses.replace(cfg, plan_paths=args.plan_paths)
+    if args.env:
+        try:
+            cfg = dataclasses.replace(cfg, env=env_overrides(cfg.env, args.env))
+        except ValueError as e:
+            ap.error(f"--env: {e}")
     if args.hierarchy == "high" and args.low_level is None:
         ap.error("--hierarchy high needs --low-level (the weight file a --hierarchy skill run exported)")
     cfg = dataclasses.replace(cfg, hierarchy=args.hierarchy, low_level=str(args.low_level or ""),

@@ -22,7 +22,7 @@ nvidia-smi -L
 mkdir -p $OUT/ckpt
 CKPT_SRC=${CKPT_SRC:-train/checkpoints/pedestrian}
 if [ "${RESUME:-0}" = 1 ]; then cp $CKPT_SRC/ckpt_*.msgpack $OUT/ckpt/ || exit 1; FS=; else FS=--from-scratch; fi
-timeout $(python3 -c "print(int($MIN * 60 + 60))") python3 train/train_pedestrian.py --config full --ckpt $OUT/ckpt --keep 1 \
+timeout $(python3 -c "print(int($MIN * 60 + 100))") python3 train/train_pedestrian.py --config full --ckpt $OUT/ckpt --keep 1 \
   --minutes $MIN $FS ${TRAIN_ARGS:-} --log $OUT/pedestrian_train_log.jsonl --export $OUT/policy.msgpack > $OUT/train_stdout.log 2>&1
 echo "train rc=$?"
 grep -v '^{' $OUT/train_stdout.log | tail -8

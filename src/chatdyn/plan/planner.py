@@ -37,7 +37,7 @@ SPEED_FACTOR = {-1: 0.5, 0: 1.0, 1: 1.5}
 class PlanConfig:
     duration: float = DEFAULT_DURATION
     dt: float = DT
-    lateral_accel: float = 2.5  # m/s^2: vehicles slow for curves
+    lateral_accel: float = curves.VEHICLE_LATERAL_ACCEL  # vehicles slow for curves
     candidates: int = 14  # start poses resolved per actor
     resolve_collisions: bool = True
     placement_retries: int = 3  # re-draw the start poses of the whole scene when an actor finds no free start

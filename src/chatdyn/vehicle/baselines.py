@@ -193,13 +193,20 @@ def _mpc_constraint_matrix(h: int, dt: float) -> np.ndarray:
     return c
 
 
-def _mpc_bounds(cfg: EnvConfig, h: int, s0):
+def _mpc_bounds(cfg: EnvConfig, h: int, s0, params, u_nom):
+    """Bounds of C U. The steering angle after step k also keeps to the grip limit at the nominal
+    speed of that step (steady cornering, v^2 sin(beta) / l_r <= max_lat_accel), so the MPC plans
+    within what the plant lets the tyres do."""
     lim = cfg.limits
     rate = lim.max_steer_rate * lim.dt
     box_lo = jnp.tile(jnp.array([-rate, -lim.max_decel]), h)
     box_hi = jnp.tile(jnp.array([rate, lim.max_accel]), h)
-    lo = jnp.concatenate([box_lo, jnp.full(h, -lim.max_steer - s0[4]), jnp.full(h, -s0[3])])
-    hi = jnp.concatenate([box_hi, jnp.full(h, lim.max_steer - s0[4]), jnp.full(h, lim.max_speed - s0[3])])
+    steer_max = jnp.full(h, lim.max_steer)
+    if lim.max_lat_accel > 0:
+        v_nom = jnp.clip(s0[3] + jnp.cumsum(u_nom[:, 1]) * lim.dt, 0.0, lim.max_speed)
+        steer_max = jnp.minimum(steer_max, dyn.grip_steer_bound(v_nom, params, lim))
+    lo = jnp.concatenate([box_lo, -steer_max - s0[4], jnp.full(h, -s0[3])])
+    hi = jnp.concatenate([box_hi, steer_max - s0[4], jnp.full(h, lim.max_speed - s0[3])])
     return lo, hi
 
 
@@ -296,7 +303,7 @@ def mpc_act(cfg: EnvConfig, tc: TrackerConfig, state: State, carry):
     y = _shift_dual(carry["y"], h)
     c_mat = jnp.asarray(_mpc_constraint_matrix(h, lim.dt), jnp.float32)
     s0 = state.vehicle.as_vector()
-    lo, hi = _mpc_bounds(cfg, h, s0)
+    lo, hi = _mpc_bounds(cfg, h, s0, state.vehicle.params, u)
     for _ in range(tc.sqp_iters):
         p_mat, q_vec = _mpc_qp(cfg, tc, state, u, s_ref, u_ref, weight)
         cu = c_mat @ u.reshape(-1)

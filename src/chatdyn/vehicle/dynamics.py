@@ -28,7 +28,10 @@ class Limits:
     max_accel: float = 4.0  # m/s^2
     max_decel: float = 8.0  # m/s^2 (braking)
     max_speed: float = 30.0  # m/s
-    max_lat_accel: float = 8.0  # m/s^2, only used to judge feasibility
+    # m/s^2: the CG's velocity may turn at most max_lat_accel / v per second (tyre grip). Without it
+    # a kinematic bicycle takes any curve at any speed (measured: 2.7 g at the 99th percentile of the
+    # held-out plans' steps). 0 disables the bound (the model of the first trained policies).
+    max_lat_accel: float = 8.0
 
 
 @jax.tree_util.register_dataclass
@@ -69,16 +72,50 @@ def step_vector(s: jax.Array, steer_cmd, accel, params, limits: Limits) -> jax.A
     max_dd = limits.max_steer_rate * dt
     new_delta = jnp.clip(delta + jnp.clip(steer_cmd - delta, -max_dd, max_dd), -limits.max_steer, limits.max_steer)
     a = jnp.clip(accel, -limits.max_decel, limits.max_accel)
-    beta = slip_angle(new_delta, params)
     lr = params[3]
     # The new steering acts within this step, and positions advance at the step's mean speed
     # (exact for constant acceleration, the same rule the planner's speed profile uses).
     v_new = jnp.clip(v + a * dt, 0.0, limits.max_speed)
     v_mid = 0.5 * (v + v_new)
+    if limits.max_lat_accel > 0:
+        new_delta = grip_limited_steer(new_delta, delta, v, v_mid, params, limits)
+    beta = slip_angle(new_delta, params)
     x = x + v_mid * jnp.cos(phi + beta) * dt
     y = y + v_mid * jnp.sin(phi + beta) * dt
     phi = phi + v_mid / lr * jnp.sin(beta) * dt
     return jnp.stack([x, y, phi, v_new, new_delta])
+
+
+def grip_limited_steer(new_delta, delta, v, v_mid, params, limits: Limits):
+    """The steering angle nearest `new_delta` that keeps the lateral acceleration within
+    max_lat_accel (tyre grip), both in steady cornering and while the steering moves.
+
+    Positions move along phi + beta. Two bounds: (1) steady cornering at this step's speed,
+    v^2 sin(beta) / l_r <= a_max; (2) from the previous step's course to this one's, the course turns
+    by the previous step's yaw (v dt / l_r * sin beta, speed at the step boundary) plus the slip
+    change beta' - beta, at most a_max dt / v_mid. Without (1), at speed (v dt > l_r) one step's
+    slip yields a larger yaw in the next and the steering would swing side to side. Where the two
+    cannot both hold (speed gained in a bend) the steering eases off: the car runs wide.
+    """
+    lf, lr = params[2], params[3]
+    beta = slip_angle(delta, params)
+    centre = beta - v * limits.dt / lr * jnp.sin(beta)
+    turn = limits.max_lat_accel * limits.dt / jnp.maximum(v_mid, 1e-3)
+    k = (lf + lr) / lr
+    to_delta = lambda b: jnp.arctan(k * jnp.tan(jnp.clip(b, -1.2, 1.2)))  # noqa: E731
+    steady = grip_steer_bound(v_mid, params, limits)
+    lo = jnp.maximum(to_delta(centre - turn), -steady)
+    hi = jnp.minimum(to_delta(centre + turn), steady)
+    return jnp.minimum(jnp.maximum(new_delta, lo), hi)
+
+
+def grip_steer_bound(v, params, limits: Limits):
+    """Largest steering angle of steady cornering at speed v within max_lat_accel
+    (v^2 sin(beta) / l_r = a_max), capped at max_steer."""
+    lf, lr = params[..., 2], params[..., 3]
+    sin_beta = jnp.clip(limits.max_lat_accel * lr / jnp.maximum(v * v, 1e-6), 0.0, 0.99)
+    delta = jnp.arctan((lf + lr) / lr * jnp.tan(jnp.arcsin(sin_beta)))
+    return jnp.minimum(delta, limits.max_steer)
 
 
 def step(state: VehicleState, steer_cmd, accel, limits: Limits) -> tuple[VehicleState, jax.Array]:

@@ -187,6 +187,9 @@ def initial_vehicle(ref: Reference, params, limits: dyn.Limits) -> dyn.VehicleSt
     i1 = jnp.minimum(1, n - 1)
     yaw_rate = wrap(ref.heading[i1] - ref.heading[0]) / limits.dt
     delta = dyn.steer_for_yaw_rate(yaw_rate, ref.speed[0], params, limits)
+    if limits.max_lat_accel > 0:  # a plan may start in a bend beyond grip
+        bound = dyn.grip_steer_bound(ref.speed[0], params, limits)
+        delta = jnp.clip(delta, -bound, bound)
     return dyn.VehicleState(ref.xy[0, 0], ref.xy[0, 1], ref.heading[0], ref.speed[0], delta, params)
 
 

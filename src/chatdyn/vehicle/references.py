@@ -1,9 +1,12 @@
 """Reference trajectories for training and evaluation, made the planner's way.
 
-Random keypoint paths go through `plan.curves.keypoints_to_trajectory` (Bézier + speed profile),
-so they carry the planner's infeasibilities: kinks at keypoints, curvature spikes, speed ramps
-that ignore curvature. All references are padded to one length T with their true `length`, so
-one compiled rollout serves every reference.
+Random keypoint paths go through `plan.curves.keypoints_to_trajectory` (Bézier + speed profile,
+with the planner's curve speed cap), so they carry the planner's infeasibilities: kinks at
+keypoints, curvature spikes, speed ramps into bends. An `uncapped_share` of them ignores
+curvature altogether (the speeds an instruction or a hand-made plan may ask for; with the
+vehicle's grip limit such bends cannot be followed at all: a stress set, and a training share so
+the policy learns to run wide gracefully). All references are padded to one length T with their
+true `length`, so one compiled rollout serves every reference.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..plan.curves import keypoints_to_trajectory
+from ..plan.curves import VEHICLE_LATERAL_ACCEL, keypoints_to_trajectory
 from ..schema import Trajectory
 
 
@@ -81,8 +84,9 @@ def random_keypoints(rng: np.random.Generator, path_length: float, speed: float 
 
 
 def random_reference(rng: np.random.Generator, horizon: int, dt: float = 0.1, v0: float | None = None,
-                     min_len: int | None = None) -> dict:
-    """One padded random reference: planner interpolation of random keypoints, speeds in 0-25 m/s."""
+                     min_len: int | None = None, curve_cap: bool = True) -> dict:
+    """One padded random reference: planner interpolation of random keypoints, speeds in 0-25 m/s,
+    slowed for bends as the planner does (`curve_cap`) or not."""
     n = int(rng.integers(min_len or max(20, horizon // 2), horizon + 1))
     duration = (n - 1) * dt
     v0 = float(rng.uniform(0.0, 25.0)) if v0 is None else float(v0)
@@ -93,15 +97,18 @@ def random_reference(rng: np.random.Generator, horizon: int, dt: float = 0.1, v0
     path_length = max(v0, v_target, 1.0) * duration * rng.uniform(1.0, 1.3) + 5.0
     kp = random_keypoints(rng, path_length, v_mean)
     traj = keypoints_to_trajectory(kp, v0, max(v_target, 0.0), duration, dt, stop_at_end=rng.uniform() < 0.3,
-                                   accel=float(rng.uniform(1.0, 4.0)), decel=float(rng.uniform(2.0, 6.0)))
+                                   accel=float(rng.uniform(1.0, 4.0)), decel=float(rng.uniform(2.0, 6.0)),
+                                   lateral_accel=VEHICLE_LATERAL_ACCEL if curve_cap else None)
     return pad_trajectory(traj, horizon)
 
 
 def reference_set(seed: int, count: int, horizon: int, dt: float = 0.1, v0: float | None = None,
-                  min_len: int | None = None) -> Reference:
-    """`count` seeded references stacked on a leading axis (training pool or a held-out set)."""
+                  min_len: int | None = None, uncapped_share: float = 0.0) -> Reference:
+    """`count` seeded references stacked on a leading axis (training pool or a held-out set); the
+    last round(uncapped_share * count) ignore curvature in their speed profile."""
     rng = np.random.default_rng(seed)
-    return stack([random_reference(rng, horizon, dt, v0, min_len) for _ in range(count)])
+    n_capped = count - int(round(uncapped_share * count))
+    return stack([random_reference(rng, horizon, dt, v0, min_len, curve_cap=i < n_capped) for i in range(count)])
 
 
 def add_noise(ref: Reference, key, sigma: float) -> Reference:

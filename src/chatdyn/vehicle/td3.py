@@ -43,9 +43,13 @@ def training_env(**overrides) -> E.EnvConfig:
     """The env TD3 trains in: random initial offsets (uniform scale, so many episodes start near
     the plan as the held-out ones do), planned speeds relative to the own speed, speed error
     weighted like position error (a CPU A/B at equal budget: speed error 0.26 -> 0.08 m/s at equal
-    position error against absolute speeds and w_vel 0.2)."""
+    position error against absolute speeds and w_vel 0.2).
+
+    The termination penalty outweighs staying at the largest deviation for ever (5 m at w_pos 1 is
+    5 / (1 - gamma) = 167 discounted at gamma 0.97): with -20, a plan beyond grip taught the policy
+    to leave the path and end the episode (7 m mean error where the MPC kept 0.5 m)."""
     return E.EnvConfig(**{"reset_noise": 1.0, "reset_noise_uniform": True, "relative_speed": True, "w_vel": 1.0,
-                          **overrides})
+                          "termination_penalty": -200.0, **overrides})
 
 
 @dataclass(frozen=True)
@@ -55,6 +59,9 @@ class TD3Config:
     horizon: int = 128  # training references are padded to this many frames
     pool_size: int = 4096  # distinct training references (planner interpolation of random keypoints)
     pool_seed: int = 1000
+    # share of training references whose speeds ignore bends (beyond grip: the policy learns to
+    # run wide and catch up rather than only to follow plans timed the planner's way)
+    uncapped_share: float = 0.2
     obstacle_prob: float = 0.3  # share of episodes with obstacles beside the path
     iterations: int = 20000  # vectorised env steps
     chunk: int = 200  # iterations per jitted scan (checkpoints fall between chunks)
@@ -134,7 +141,7 @@ def policy_fn(config_or_hidden, params: dict):
 
 
 def make_pool(config: TD3Config) -> Reference:
-    return reference_set(config.pool_seed, config.pool_size, config.horizon)
+    return reference_set(config.pool_seed, config.pool_size, config.horizon, uncapped_share=config.uncapped_share)
 
 
 def _sample_episode(config: TD3Config, env_cfg: E.EnvConfig, key, pool: Reference) -> E.State:
