@@ -167,23 +167,3 @@ def test_disc_replay_ring_fills_one_slot_per_iteration():
     with pytest.raises(Exception, match="disc_replay"):
         ppo.make_train(dataclasses.replace(ppo.TINY, disc_replay=-1))
 
-
-def test_train_cli_env_overrides_parse_and_reject():
-    """--env FIELD=VALUE takes the field's type; unknown fields and bad values fail naming them."""
-    import importlib.util
-    from pathlib import Path
-
-    from chatdyn.pedestrian.env import EnvConfig
-
-    spec = importlib.util.spec_from_file_location("train_pedestrian", Path(__file__).parents[1] / "train" / "train_pedestrian.py")
-    tp = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tp)
-    cfg = tp.env_overrides(EnvConfig(), ["max_deviation=3.0", "episode_steps=90"])
-    assert cfg.max_deviation == 3.0 and cfg.episode_steps == 90 and isinstance(cfg.episode_steps, int)
-    assert cfg.fall_head_height == EnvConfig().fall_head_height  # the rest untouched
-    with pytest.raises(ValueError, match="max_devation"):
-        tp.env_overrides(EnvConfig(), ["max_devation=3"])
-    with pytest.raises(ValueError, match="episode_steps='long' is not a valid int"):
-        tp.env_overrides(EnvConfig(), ["episode_steps=long"])
-    with pytest.raises(ValueError, match="not FIELD=VALUE"):
-        tp.env_overrides(EnvConfig(), ["max_deviation"])

@@ -4,7 +4,8 @@
     python train/train_pedestrian.py --config full --ckpt train/checkpoints/pedestrian --minutes 8 \
         --log eval/results/pedestrian_train_log.jsonl [--export train/checkpoints/pedestrian/policy.msgpack]
 
-Each call restores the newest checkpoint in --ckpt (if any), trains for --minutes (wall clock of the
+--set FIELD=VALUE / --env FIELD=VALUE change a training / env config field for this call (a resumed run
+takes the new value; the checkpoint's config records it). Each call restores the newest checkpoint in --ckpt (if any), trains for --minutes (wall clock of the
 training loop, compile included) or --iterations, and checkpoints (every `checkpoint_every`
 iterations and at the end, keeping the newest --keep); a training run spans several calls.
 With --config full a checkpoint is about 10 MB (Adam moments in bfloat16), so it can come back from
@@ -33,23 +34,6 @@ import time
 from pathlib import Path
 
 
-def env_overrides(env_cfg, items: list[str]):
-    """EnvConfig with FIELD=VALUE overrides, each value parsed as its field's type."""
-    fields = {f.name: f for f in dataclasses.fields(env_cfg)}
-    changes = {}
-    for item in items:
-        name, sep, raw = item.partition("=")
-        if not sep or name not in fields:
-            raise ValueError(f"{item!r} is not FIELD=VALUE with FIELD one of {', '.join(sorted(fields))}")
-        kind = type(getattr(env_cfg, name))
-        try:
-            value = {"True": True, "False": False}[raw] if kind is bool else kind(raw)
-        except (KeyError, ValueError):
-            raise ValueError(f"{name}={raw!r} is not a valid {kind.__name__}") from None
-        changes[name] = value
-    return dataclasses.replace(env_cfg, **changes)
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="PPO + AMP pedestrian training (resumable)")
     ap.add_argument("--config", choices=["tiny", "full", "paper"], default="tiny")
@@ -70,9 +54,11 @@ def main(argv=None) -> int:
                          "full default 256, a quarter of the episodes)")
     ap.add_argument("--disc-replay", type=int, default=None,
                     help="AMP replay: past policy windows kept per env for the discriminator (0 = off, default)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a training-config field, dotted into nested ones (e.g. --set disc_grad_penalty=10); "
+                         "repeatable; a resumed run takes the new value")
     ap.add_argument("--env", action="append", default=[], metavar="FIELD=VALUE",
-                    help="override an EnvConfig field, e.g. --env max_deviation=3.0 (repeatable; a resumed run "
-                         "takes the new value)")
+                    help="the same for the env config: --env max_deviation=3.0 is --set env.max_deviation=3.0")
     ap.add_argument("--log", type=Path, default=None, help="append one JSON line per iteration")
     ap.add_argument("--export", type=Path, default=None, help="write the policy weights (msgpack) at the end")
     ap.add_argument("--keep", type=int, default=2, help="checkpoints kept in --ckpt")
@@ -90,6 +76,7 @@ def main(argv=None) -> int:
     from chatdyn.errors import ChatDynError
     from chatdyn.pedestrian import ppo
     from chatdyn.rl import checkpoint, normalize
+    from chatdyn.rl.overrides import apply_overrides
 
     par.init_distributed(args.distributed or None)
     # a resumed call on a warm machine loads the ~1 min training-step compile from disk
@@ -114,11 +101,10 @@ def main(argv=None) -> int:
         if args.plan_paths < 0:
             ap.error("--plan-paths must be >= 0")
         cfg = dataclasses.replace(cfg, plan_paths=args.plan_paths)
-    if args.env:
-        try:
-            cfg = dataclasses.replace(cfg, env=env_overrides(cfg.env, args.env))
-        except ValueError as e:
-            ap.error(f"--env: {e}")
+    try:
+        cfg = apply_overrides(cfg, [*args.set, *(f"env.{item}" for item in args.env)])
+    except ValueError as e:
+        ap.error(f"--set/--env: {e}")
     if args.hierarchy == "high" and args.low_level is None:
         ap.error("--hierarchy high needs --low-level (the weight file a --hierarchy skill run exported)")
     cfg = dataclasses.replace(cfg, hierarchy=args.hierarchy, low_level=str(args.low_level or ""),

@@ -1,7 +1,7 @@
 """Train the TD3 trajectory tracker (or one of its ablations / the Xu et al. baseline).
 
   python train/train_vehicle.py --config tiny|cpu|full [--variant ours|xu|no_filter|direct|no_history]
-      [--ckpt DIR] [--minutes M] [--seed S] [--ship weights.msgpack]
+      [--ckpt DIR] [--minutes M] [--seed S] [--ship weights.msgpack] [--set env.termination_penalty=-60 ...]
   python train/train_vehicle.py --config full --variants ours,xu,no_filter,direct,no_history --ship-dir DIR
 
 Resumes from DIR's newest checkpoint; a run stopped by --minutes (or killed) continues where its
@@ -32,6 +32,7 @@ import jax
 from chatdyn import parallel as par
 from chatdyn.compile_cache import enable_compile_cache
 from chatdyn.errors import ChatDynError
+from chatdyn.rl.overrides import apply_overrides
 from chatdyn.vehicle import env as E
 from chatdyn.vehicle import td3
 from chatdyn.vehicle.executor import save_policy
@@ -77,12 +78,19 @@ def main(argv=None) -> int:
     ap.add_argument("--ship-dir", type=Path, default=None, help="with --variants: write DIR/<variant>.msgpack")
     ap.add_argument("--devices", type=int, default=None, help="train data parallel on N devices (default: all visible)")
     ap.add_argument("--distributed", action="store_true", help="join a multi-host run (jax.distributed) first")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a TD3Config field, dotted into nested ones (e.g. --set uncapped_share=0.3, "
+                         "--set env.termination_penalty=-60); applied after the variant's own settings; repeatable")
     args = ap.parse_args(argv)
     par.init_distributed(args.distributed or None)
     enable_compile_cache()  # resumed calls load the training-chunk compile from disk
 
     names = [v for v in args.variants.split(",") if v] if args.variants else [args.variant]
     configs = {v: build_config(args.config, v, args.iterations, pad_history=len(names) > 1) for v in names}
+    try:
+        configs = {v: apply_overrides(c, args.set) for v, c in configs.items()}
+    except ValueError as e:
+        raise SystemExit(f"--set: {e}") from None
     cfg = configs[names[0]]
     logf = open(args.log, "a") if args.log else None
     tag = ",".join(names)
