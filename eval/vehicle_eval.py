@@ -42,6 +42,11 @@ HORIZON = 100
 # measure mixes two steps' speeds, a few per cent at most for a vehicle at the limit (tested in
 # tests/test_vehicle_env.py); a plan's bends beyond grip exceed it by multiples.
 LAT_TOL = 1.05
+
+
+def share_over_lat_accel(f, limit: float) -> float:
+    """Share of the judged steps of a `feasibility` result above LAT_TOL x the limit."""
+    return float(np.mean(f["lat"][f["ok"]] > LAT_TOL * limit))
 CLASSICAL = ("pure_pursuit", "stanley", "lqr", "ilqr", "mpc")
 LEARNED = ("ours", "xu", "no_filter", "direct", "no_history", "v1_obs")
 
@@ -172,7 +177,7 @@ def main(argv=None) -> int:
     for k, f in outs.items():
         feas[k] = {m: f[m] for m in ("max_curvature", "p99_curvature", "max_lat_accel", "p99_lat_accel", "max_slip")}
         feas[k]["share_over_curvature"] = float(np.mean(f["curv"][f["ok"]] > kappa_max * 1.01))
-        feas[k]["share_over_lat_accel"] = float(np.mean(f["lat"][f["ok"]] > LAT_TOL * lim.max_lat_accel))
+        feas[k]["share_over_lat_accel"] = share_over_lat_accel(f, lim.max_lat_accel)
     res["feasibility"] = feas
 
     # 4b. beyond grip: plans whose speeds ignore the bends (no curve speed cap), v0 = 10 and 20
@@ -182,14 +187,14 @@ def main(argv=None) -> int:
         pf = feasibility(np.asarray(refs_u.xy[..., 0]), np.asarray(refs_u.xy[..., 1]), np.asarray(refs_u.heading),
                          np.asarray(refs_u.speed))
         stress["plan"][str(v)] = {"p99_lat_accel": pf["p99_lat_accel"],
-                                  "share_over_lat_accel": float(np.mean(pf["lat"][pf["ok"]] > LAT_TOL * lim.max_lat_accel))}
+                                  "share_over_lat_accel": share_over_lat_accel(pf, lim.max_lat_accel)}
         for name in [n for n in ("ours", "mpc", "pure_pursuit") if n in names]:
             fr = jax.device_get(run(name, pols, refs_u))
             ff = feasibility(fr["x"], fr["y"], fr["heading"], fr["speed"])
             pos, vel = errors(fr)
             stress.setdefault(name, {})[str(v)] = {
                 "pos": pos, "vel": vel, "p99_lat_accel": ff["p99_lat_accel"],
-                "share_over_lat_accel": float(np.mean(ff["lat"][ff["ok"]] > LAT_TOL * lim.max_lat_accel))}
+                "share_over_lat_accel": share_over_lat_accel(ff, lim.max_lat_accel)}
     res["beyond_grip"] = stress
 
     # 5. obstacles beside the path (v0 = 10): tracking error and min clearance, with / without the obstacles

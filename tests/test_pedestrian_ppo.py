@@ -166,4 +166,3 @@ def test_disc_replay_ring_fills_one_slot_per_iteration():
     assert int(learner.iteration) == 2 and float(jnp.isfinite(m["disc_loss"]))
     with pytest.raises(Exception, match="disc_replay"):
         ppo.make_train(dataclasses.replace(ppo.TINY, disc_replay=-1))
-

@@ -11,9 +11,9 @@ import numpy as np
 from .. import geometry as geo
 from ..schema import Trajectory
 
-
 # m/s^2: the lateral acceleration at which the planner times vehicles through curves
 VEHICLE_LATERAL_ACCEL = 2.5
+
 
 def bezier_path(keypoints, headings=None, step: float = 0.25, handle: float = 1.0 / 3.0) -> np.ndarray:
     """Dense path through keypoints, one cubic Bézier per pair with C1 tangents.

@@ -63,6 +63,12 @@ def slip_angle(delta, params):
     return jnp.arctan(lr / (lf + lr) * jnp.tan(delta))
 
 
+def steer_for_slip(beta, params):
+    """Inverse of `slip_angle`: the steering angle that gives slip angle beta (|beta| < pi / 2)."""
+    lf, lr = params[..., 2], params[..., 3]
+    return jnp.arctan((lf + lr) / lr * jnp.tan(beta))
+
+
 def step_vector(s: jax.Array, steer_cmd, accel, params, limits: Limits) -> jax.Array:
     """One dt on the state vector (x, y, phi, v, delta); steering moves toward `steer_cmd` at most
     at the steering rate, acceleration is clipped, speed stays in [0, max_speed]. Differentiable
@@ -97,12 +103,11 @@ def grip_limited_steer(new_delta, delta, v, v_mid, params, limits: Limits):
     slip yields a larger yaw in the next and the steering would swing side to side. Where the two
     cannot both hold (speed gained in a bend) the steering eases off: the car runs wide.
     """
-    lf, lr = params[2], params[3]
+    lr = params[3]
     beta = slip_angle(delta, params)
     centre = beta - v * limits.dt / lr * jnp.sin(beta)
     turn = limits.max_lat_accel * limits.dt / jnp.maximum(v_mid, 1e-3)
-    k = (lf + lr) / lr
-    to_delta = lambda b: jnp.arctan(k * jnp.tan(jnp.clip(b, -1.2, 1.2)))  # noqa: E731
+    to_delta = lambda b: steer_for_slip(jnp.clip(b, -1.2, 1.2), params)  # noqa: E731
     steady = grip_steer_bound(v_mid, params, limits)
     lo = jnp.maximum(to_delta(centre - turn), -steady)
     hi = jnp.minimum(to_delta(centre + turn), steady)
@@ -112,10 +117,8 @@ def grip_limited_steer(new_delta, delta, v, v_mid, params, limits: Limits):
 def grip_steer_bound(v, params, limits: Limits):
     """Largest steering angle of steady cornering at speed v within max_lat_accel
     (v^2 sin(beta) / l_r = a_max), capped at max_steer."""
-    lf, lr = params[..., 2], params[..., 3]
-    sin_beta = jnp.clip(limits.max_lat_accel * lr / jnp.maximum(v * v, 1e-6), 0.0, 0.99)
-    delta = jnp.arctan((lf + lr) / lr * jnp.tan(jnp.arcsin(sin_beta)))
-    return jnp.minimum(delta, limits.max_steer)
+    sin_beta = jnp.clip(limits.max_lat_accel * params[..., 3] / jnp.maximum(v * v, 1e-6), 0.0, 0.99)
+    return jnp.minimum(steer_for_slip(jnp.arcsin(sin_beta), params), limits.max_steer)
 
 
 def step(state: VehicleState, steer_cmd, accel, limits: Limits) -> tuple[VehicleState, jax.Array]:
@@ -133,10 +136,8 @@ def velocity(state: VehicleState) -> jax.Array:
 
 def steer_for_yaw_rate(yaw_rate, v, params, limits: Limits):
     """Steering angle that gives `yaw_rate` at speed v (inverse of the model; clipped to limits)."""
-    lf, lr = params[..., 2], params[..., 3]
-    sin_beta = jnp.clip(yaw_rate * lr / jnp.maximum(v, 0.5), -0.99, 0.99)
-    delta = jnp.arctan((lf + lr) / lr * jnp.tan(jnp.arcsin(sin_beta)))
-    return jnp.clip(delta, -limits.max_steer, limits.max_steer)
+    sin_beta = jnp.clip(yaw_rate * params[..., 3] / jnp.maximum(v, 0.5), -0.99, 0.99)
+    return jnp.clip(steer_for_slip(jnp.arcsin(sin_beta), params), -limits.max_steer, limits.max_steer)
 
 
 def random_params(key, p_named: float = 0.6) -> jax.Array:
