@@ -8,7 +8,9 @@ Resumes from DIR's newest checkpoint; a run stopped by --minutes (or killed) con
 last checkpoint left it. --ship writes the policy as msgpack with a JSON sidecar (command, config,
 training log, machine). --variants trains several variants side by side in one vmapped program
 (the same iterations, updates and seed for each: a like-for-like ablation) and --ship-dir writes
-DIR/<variant>.msgpack (+ .json) for each.
+DIR/<variant>.msgpack (+ .json) for each. A variant may carry its own env settings as
+BASE@FIELD=VALUE[@FIELD=VALUE...] (e.g. --variants ours@termination_penalty=-60,ours@termination_penalty=-200:
+a sweep trained side by side); its files are named with '@' and '=' kept and '/' removed.
 
 --devices N trains data parallel on the first N visible devices (default: all): each device steps
 num_envs / N envs and keeps buffer_size / N replay rows; num_envs, batch_size and buffer_size must
@@ -50,12 +52,18 @@ VARIANTS = {
 
 
 def build_config(name: str, variant: str, iterations: int | None = None, pad_history: bool = False) -> td3.TD3Config:
+    """The config of `variant`: a name of VARIANTS, optionally followed by @FIELD=VALUE env settings."""
     if name not in td3.CONFIGS:
         raise SystemExit(f"--config must be one of {sorted(td3.CONFIGS)}, not {name!r}")
-    if variant not in VARIANTS:
-        raise SystemExit(f"--variant must be one of {sorted(VARIANTS)}, not {variant!r}")
+    base, *env_sets = variant.split("@")
+    if base not in VARIANTS:
+        raise SystemExit(f"--variant must be one of {sorted(VARIANTS)} (optionally BASE@FIELD=VALUE), not {variant!r}")
     cfg = td3.CONFIGS[name]
-    env = dataclasses.replace(cfg.env, **VARIANTS[variant])
+    env = dataclasses.replace(cfg.env, **VARIANTS[base])
+    try:  # only env fields: everything else is shared by the variants of one program
+        env = apply_overrides(env, env_sets)
+    except ValueError as e:
+        raise SystemExit(f"variant {variant!r}: {e}") from None
     if pad_history and not env.history:  # one observation layout for variants trained together
         env = dataclasses.replace(env, pad_history=True)
     cfg = dataclasses.replace(cfg, env=env)
@@ -91,6 +99,9 @@ def main(argv=None) -> int:
         configs = {v: apply_overrides(c, args.set) for v, c in configs.items()}
     except ValueError as e:
         raise SystemExit(f"--set: {e}") from None
+    shared = {v: dataclasses.replace(c, env=None) for v, c in configs.items()}
+    if len(set(map(repr, shared.values()))) > 1:
+        raise SystemExit("variants trained together differ outside their env settings; use --set for those")
     cfg = configs[names[0]]
     logf = open(args.log, "a") if args.log else None
     tag = ",".join(names)
@@ -125,7 +136,7 @@ def main(argv=None) -> int:
         targets[names[0]] = args.ship
     if args.ship_dir:
         args.ship_dir.mkdir(parents=True, exist_ok=True)
-        targets.update({v: args.ship_dir / f"{v}.msgpack" for v in names})
+        targets.update({v: args.ship_dir / f"{v.replace('/', '')}.msgpack" for v in names})
     command = "python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv or sys.argv[1:])])
     for v, path in targets.items():
         prefix = f"{v}/" if envs else ""
