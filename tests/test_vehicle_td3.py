@@ -49,3 +49,32 @@ def test_variants_must_share_the_observation_size():
     cfg = td3.CONFIGS["tiny"]
     with pytest.raises(ValueError, match="pad_history"):
         td3.make_fns(cfg, (cfg.env, dataclasses.replace(cfg.env, history=False)))
+
+
+def test_plan_noise_perturbs_only_the_planned_positions():
+    cfg = td3.CONFIGS["tiny"]
+    pool = td3.make_pool(cfg)
+    key = jax.random.PRNGKey(3)
+    clean = td3._sample_episode(cfg, cfg.env, key, pool)
+    noisy = td3._sample_episode(dataclasses.replace(cfg, plan_noise=0.5), cfg.env, key, pool)
+    n = int(clean.ref.length)
+    shift = np.linalg.norm(np.asarray(noisy.ref.xy - clean.ref.xy)[:n], axis=-1)
+    assert 0 < shift.mean() < 0.5 * 1.26  # at most E|N(0, 0.5^2 I_2)| = 0.63 m (scale drawn from U(0, 0.5))
+    np.testing.assert_array_equal(noisy.ref.speed, clean.ref.speed)  # same episode otherwise
+    np.testing.assert_array_equal(noisy.ref.heading, clean.ref.heading)
+    np.testing.assert_array_equal(noisy.obstacles.mask, clean.obstacles.mask)
+
+
+def test_sweep_variants_carry_their_own_env_settings():
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("train_vehicle", Path(__file__).parents[1] / "train/train_vehicle.py")
+    tv = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tv)
+    cfg = tv.build_config("tiny", "no_filter@termination_penalty=-60@tau_future=12")
+    assert (cfg.env.alpha, cfg.env.termination_penalty, cfg.env.tau_future) == (0.0, -60.0, 12)
+    with pytest.raises(SystemExit, match="no field 'bogus'"):
+        tv.build_config("tiny", "ours@bogus=1")
+    with pytest.raises(SystemExit, match="must be one of"):
+        tv.build_config("tiny", "nope@tau_future=3")

@@ -36,7 +36,7 @@ from ..rl import normalize, replay
 from ..rl.networks import make_mlp
 from . import dynamics as dyn
 from . import env as E
-from .references import Obstacles, Reference, random_obstacles, reference_set
+from .references import Obstacles, Reference, add_noise, random_obstacles, reference_set
 
 
 def training_env(**overrides) -> E.EnvConfig:
@@ -63,6 +63,9 @@ class TD3Config:
     # run wide and catch up rather than only to follow plans timed the planner's way)
     uncapped_share: float = 0.2
     obstacle_prob: float = 0.3  # share of episodes with obstacles beside the path
+    # robustness: each episode adds Gaussian noise of a scale drawn from U(0, plan_noise) m to the
+    # planned positions (headings and speeds kept), the perturbation eval/vehicle_eval.py tests
+    plan_noise: float = 0.0
     iterations: int = 20000  # vectorised env steps
     chunk: int = 200  # iterations per jitted scan (checkpoints fall between chunks)
     critic_updates: int = 4  # critic updates per iteration (a multiple of policy_delay)
@@ -148,6 +151,9 @@ def _sample_episode(config: TD3Config, env_cfg: E.EnvConfig, key, pool: Referenc
     k1, k2, k3, k4 = jax.random.split(key, 4)
     i = jax.random.randint(k1, (), 0, pool.xy.shape[0])
     ref = jax.tree.map(lambda a: a[i], pool)
+    if config.plan_noise > 0:
+        k_scale, k_xy = jax.random.split(jax.random.fold_in(key, 5))  # the other draws stay as without noise
+        ref = add_noise(ref, k_xy, config.plan_noise * jax.random.uniform(k_scale))
     k = config.env.n_obstacles
     obst = random_obstacles(k3, ref, k)
     use = jax.random.uniform(k4) < config.obstacle_prob
