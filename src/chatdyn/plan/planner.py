@@ -388,6 +388,19 @@ def _turning_followers(scene: Scene, agent: dict, fp) -> float:
     return want
 
 
+def _junction_gap(g, c: kp.Cursor, kind: str, ref: ActorPlan, rx: float, ry: float) -> float | None:
+    """|difference| of the two vehicles' distances to their next junction (they meet there when the
+    gap is small), or None when it does not apply (not two vehicles on lanes, no junction ahead)."""
+    if not (kind == "vehicle" and ref.kind == "vehicle" and c.lane and ref.keypoints):
+        return None
+    lane_ref = ref.keypoints[0].get("lane")
+    if lane_ref not in g.lanes:
+        return None
+    d1 = kp.junction_distance(g, c.lane, c.s)
+    d2 = kp.junction_distance(g, lane_ref, g.frenet(lane_ref, [rx, ry])[0])
+    return abs(d1 - d2) if np.isfinite(d1) and np.isfinite(d2) else None
+
+
 def _relation_prescore(scene: Scene, c: kp.Cursor, kind: str, rel: str, ref: ActorPlan | None) -> float:
     if ref is None or rel == "none":
         return 0.0
@@ -403,24 +416,12 @@ def _relation_prescore(scene: Scene, c: kp.Cursor, kind: str, rel: str, ref: Act
         return 0.5 * abs(along - want) + (0.0 if rel == "beside" else 1.0) * abs(across) + 10.0 * (1 - math.cos(dh))
     if rel == "oncoming":
         s = 10.0 * (1.0 + math.cos(dh))
-        if kind == "vehicle" and ref.kind == "vehicle" and c.lane and ref.keypoints:
-            lane_ref = ref.keypoints[0].get("lane")
-            if lane_ref in g.lanes:
-                d1 = kp.junction_distance(g, c.lane, c.s)
-                d2 = kp.junction_distance(g, lane_ref, g.frenet(lane_ref, [rx, ry])[0])
-                if np.isfinite(d1) and np.isfinite(d2):
-                    return s + 0.3 * abs(d1 - d2)
-        return s + 0.2 * abs(dist - 35.0)
+        gap = _junction_gap(g, c, kind, ref, rx, ry)
+        return s + (0.2 * abs(dist - 35.0) if gap is None else 0.3 * gap)
     if rel == "crossing":
         s = 10.0 * abs(math.cos(dh))
-        if kind == "vehicle" and ref.kind == "vehicle" and c.lane and ref.keypoints:
-            lane_ref = ref.keypoints[0].get("lane")
-            if lane_ref in g.lanes:
-                d1 = kp.junction_distance(g, c.lane, c.s)
-                d2 = kp.junction_distance(g, lane_ref, g.frenet(lane_ref, [rx, ry])[0])
-                if np.isfinite(d1) and np.isfinite(d2):
-                    return s + 0.3 * abs(d1 - d2)
-        return s
+        gap = _junction_gap(g, c, kind, ref, rx, ry)
+        return s if gap is None else s + 0.3 * gap
     if rel == "near":
         s = 0.6 * abs(dist - (5.0 if kind == "pedestrian" else 12.0))
         if kind == "pedestrian":
