@@ -28,7 +28,8 @@ PARAPHRASES = {
     "stop": ["A car stops.", "A truck comes to a halt.", "A bus brakes to a stop."],
     "static": ["A truck is parked.", "A parked car.", "There is a stationary bus."],
     "straight": ["A car drives straight through the intersection.", "A bus goes straight ahead.",
-                 "A car continues along the road.", "A truck drives down the street."],
+                 "A car continues along the road.", "A truck drives down the street.",
+                 "A car drives towards the intersection."],
     "cross_road": ["A man crosses the road.", "A child runs across the street.", "A woman walks to the other side of the road.",
                    "A pedestrian jaywalks."],
     "walk_sidewalk": ["A woman walks along the sidewalk.", "A man strolls down the pavement.", "A jogger jogs."],
@@ -60,6 +61,19 @@ def test_interactions_dependencies_and_schedule():
     assert ans["interactions"] == [{"type": "arm_around_shoulder", "actors": ["ped_0", "ped_1"]}]
     _, ans = _movements("A man pushes a woman.")
     assert ans["interactions"][0]["type"] == "push" and ans["schedule"] == [["ped_1"], ["ped_0"]]
+
+
+def test_mutual_placements_keep_one_and_contradictions_are_named():
+    # each car is placed oncoming of the other: one placement says it all, and two would be a cycle
+    moves, ans = _movements("A car drives towards the intersection while an oncoming truck turns left.")
+    assert moves == {"car_0": "straight", "truck_0": "turn_left"}
+    starts = {a["id"]: a["start"] for a in ans["agents"]}
+    assert starts["car_0"]["relation"] == "none" and starts["truck_0"]["relation"] == "oncoming"
+    assert starts["truck_0"]["of"] == "car_0" and ans["schedule"] == [["car_0"], ["truck_0"]]
+    _, ans = _movements("Two cars approach the junction from opposite directions and one turns right.")
+    assert [a["start"]["relation"] for a in ans["agents"]].count("oncoming") == 1
+    with pytest.raises(PlanError, match="car_0 .* starts behind truck_0 and truck_0 .* starts behind car_0"):
+        oracle_answer("A car is behind a truck and the truck is behind the car.")
 
 
 def test_passive_voice_and_pronouns():

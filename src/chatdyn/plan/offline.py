@@ -242,7 +242,8 @@ PATTERNS: list[Pattern] = [
                        "hang right", "turn ~ to right"], "vehicle"),
     *_p("straight", ["straight", "go|drive|continue|keep|head|proceed|travel|move|carry|cruise ~ ahead|forward|on",
                      "through ~ intersection|junction|crossroad", "cross ~ intersection|junction|crossroad",
-                     "continue", "drive|go along|down|up ~ road|street", "pass through"], "vehicle"),
+                     "continue", "drive|go along|down|up ~ road|street", "pass through",
+                     "toward|towards ~ intersection|junction|crossroad"], "vehicle"),
     # --- pedestrians
     *_p("cross_road", ["cross", "jaywalk", "walk|run|go|hurry|dash|jog|step|rush|stroll|move|head|sprint|make ~ across",
                        "get ~ across", "get|go|walk|run ~ to other side", "reach other side", "cross over",
@@ -1417,6 +1418,18 @@ def _untangle(scene: SceneDraft) -> None:
             ag.start_of = others[0] if others else None
             if ag.start_of is None:
                 ag.start_relation = "none"
+    # Mutual placements ("a car ... an oncoming truck" places each oncoming of the other): one of
+    # them says it all, and both would make each agent wait for the other. The later-mentioned agent
+    # keeps its placement; placements that contradict each other make an impossible instruction.
+    for ag in scene.agents:
+        other = scene.get(ag.start_of) if ag.start_of else None
+        if other is None or other.start_of != ag.id:
+            continue
+        if ag.start_relation != {"ahead": "behind", "behind": "ahead"}.get(other.start_relation, other.start_relation):
+            raise PlanError(f"{ag.id} ({ag.name}) starts {ag.start_relation.replace('_', ' ')} {other.id} and "
+                            f"{other.id} ({other.name}) starts {other.start_relation.replace('_', ' ')} {ag.id}: "
+                            "the two placements contradict each other")
+        ag.start_relation, ag.start_of = "none", None  # `ag` comes first in mention order
     targets = {a.id: {s[1] for s in a.steps if s[1]} for a in scene.agents}
     for ag in scene.agents:
         of = ag.start_of
