@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from chatdyn.errors import PlanError
@@ -74,6 +75,39 @@ def test_mutual_placements_keep_one_and_contradictions_are_named():
     assert [a["start"]["relation"] for a in ans["agents"]].count("oncoming") == 1
     with pytest.raises(PlanError, match="car_0 .* starts behind truck_0 and truck_0 .* starts behind car_0"):
         oracle_answer("A car is behind a truck and the truck is behind the car.")
+
+
+# Sentences a user writes that once failed or lost a participant: each must plan these movements
+# and starts (relation, of) - the roles of agents named only as a place, positions that make a
+# second agent, sides that are not turns.
+SCENES = [
+    ("A car drives next to a truck.", {"car_0": ("straight", "beside", "truck_0"), "truck_0": ("straight", "none", None)}),
+    ("A man stands next to a car.", {"ped_0": ("static", "beside", "car_0"), "car_0": ("static", "none", None)}),
+    ("A man walks beside a woman.", {"ped_0": ("walk_sidewalk", "beside", "ped_1"),
+                                     "ped_1": ("walk_sidewalk", "none", None)}),
+    ("A car goes straight and a truck coming from the left turns right.",
+     {"car_0": ("straight", "none", None), "truck_0": ("turn_right", "crossing", "car_0")}),
+    ("The car in front stops suddenly and the car behind brakes.",
+     {"car_0": ("stop", "none", None), "car_1": ("yield", "behind", "car_0")}),
+    ("A car stops and the car behind it brakes.", {"car_0": ("stop", "none", None), "car_1": ("yield", "behind", "car_0")}),
+]
+
+
+@pytest.mark.parametrize("text, want", SCENES)
+def test_roles_positions_and_sides(text, want):
+    _, ans = _movements(text)
+    got = {a["id"]: (a["movement"], a["start"]["relation"], a["start"]["of"]) for a in ans["agents"]}
+    assert got == want
+
+
+def test_walking_beside_someone_stays_beside_them():
+    from chatdyn.map import load_map
+    from chatdyn.plan.planner import plan_scene
+
+    plan = plan_scene("A man walks beside a woman.", load_map("procedural:intersection"), seed=0)
+    man, woman = ({a.id: a for a in plan.actors}[k].trajectory for k in ("ped_0", "ped_1"))
+    gap = np.hypot(man.x - woman.x, man.y - woman.y)
+    assert 0.4 < gap.min() and gap.max() < 1.2  # side by side all the way, not two walks that part
 
 
 def test_passive_voice_and_pronouns():

@@ -284,6 +284,9 @@ PLACEMENT_PATTERNS: list[Pattern] = [
                        "curb lane"]),
 ]
 
+FROM_SIDE_PATTERNS = [p for p in PLACEMENT_PATTERNS if p.text.startswith("from ~ left|right")]
+assert FROM_SIDE_PATTERNS, "the crossing placement 'from ~ left|right' is missing"
+
 SUPPORTED_SUMMARY = (
     "vehicles (car, taxi, truck, bus, van, motorcycle, bicycle) that are parked, go straight, turn left/right, "
     "make a U-turn, change lanes left/right, overtake, pull over (or pick up / drop off someone), follow, "
@@ -341,7 +344,22 @@ def normalise(text: str) -> str:
             continue
         t = re.sub(rf"\b{phrase}\b", f" {repl} ", t)
     t = re.sub(r"\bon foot\b", " ", t)
-    return t
+    return _second_by_position(t)
+
+
+_BY_POSITION = re.compile(r"\bthe (\w+) (behind|in front|ahead)( of)?( it| him| her| them)?\b(?!\s+(?:of|the|a|an|his|her|their)\b)")
+
+
+def _second_by_position(t: str) -> str:
+    """'a car stops and the car behind (it) brakes': a second car, placed behind the first, not the
+    first one again (a definite noun would otherwise resolve to it and the second car be lost)."""
+    def repl(m):
+        noun, where, pronoun = m.group(1), m.group(2), m.group(4)
+        if not re.search(rf"\b{noun}\b", t[: m.start()]):
+            return m.group(0)  # the first of its kind: 'the car in front stops' introduces it
+        return f"another {noun} {'in front of' if where == 'in front' else where + ' of' if where == 'ahead' else where}" \
+               f"{pronoun or ' it'}"
+    return _BY_POSITION.sub(repl, t)
 
 
 def lemma_of(word: str) -> tuple[str, bool]:
@@ -966,6 +984,14 @@ class Understanding:
         used = [False] * len(items)
         found = False
         movements: list[tuple[int, str, Any]] = []
+        # "coming from the left" says where an agent comes from; read it before the movements, or
+        # "from the left turns right" would read as a left turn
+        placement: list[tuple[str, Any]] = []
+        for pat in FROM_SIDE_PATTERNS:
+            for start, end, target in _match_all(pat.text, items, used):
+                for k in range(start, end):
+                    used[k] = True
+                placement.append((pat.intent, target))
         for pat in PATTERNS:
             if pat.applies not in ("any", typ):
                 continue
@@ -973,15 +999,9 @@ class Understanding:
                 for k in range(start, end):
                     used[k] = True
                 movements.append((start, pat.intent, target))
-        turned = [m for m in movements if m[1] in ("turn_left", "turn_right", "lane_change_left", "lane_change_right")]
-        stray = [x for k, x in enumerate(items) if isinstance(x, str) and x in ("left", "right") and not used[k]]
-        if turned and stray:
-            raise PlanError(f"ambiguous clause '{clause_text}': it names both a {turned[0][1].replace('_', ' ')} and "
-                            f"'{stray[0]}'; say one direction per movement (e.g. 'turns left, then turns right')")
         if negated and movements:
             raise PlanError(f"cannot plan a negated action in clause '{clause_text}': say what the participant "
                             f"does instead (e.g. 'goes straight' rather than 'does not turn')")
-        placement: list[tuple[str, Any]] = []
         for pat in PLACEMENT_PATTERNS:
             for start, end, target in _match_all(pat.text, items, used):
                 for k in range(start, end):
@@ -993,6 +1013,12 @@ class Understanding:
                     self._place_object(before, pat.intent, target, owners)
                     continue
                 placement.append((pat.intent, target))
+        # after the placements took their words ("coming from the left" places, it does not turn)
+        turned = [m for m in movements if m[1] in ("turn_left", "turn_right", "lane_change_left", "lane_change_right")]
+        stray = [x for k, x in enumerate(items) if isinstance(x, str) and x in ("left", "right") and not used[k]]
+        if turned and stray:
+            raise PlanError(f"ambiguous clause '{clause_text}': it names both a {turned[0][1].replace('_', ' ')} and "
+                            f"'{stray[0]}'; say one direction per movement (e.g. 'turns left, then turns right')")
         # manner words
         speed = 0.0
         run = False
@@ -1328,6 +1354,7 @@ def draft_to_oracle(scene: SceneDraft, instruction: str) -> dict:
     agents_out = []
     deps: dict[str, set[str]] = {}
     _untangle(scene)
+    _imply_from_placements(scene)
     for ag in scene.agents:
         steps = clean_steps(ag.steps)
         if not steps and not ag.implied and ag.behaviors and ag.type == "pedestrian":
@@ -1440,6 +1467,29 @@ def _untangle(scene: SceneDraft) -> None:
                     or other.start_of == ag.id:
                 other.start_relation, other.start_of = inverse, ag.id
             ag.start_relation, ag.start_of = "none", None
+
+
+def _imply_from_placements(scene: SceneDraft) -> None:
+    """An agent named only as where another one starts ("a car drives next to a truck", "a man stands
+    next to a car") does what fits that role: a vehicle beside, behind, ahead of, oncoming or crossing a
+    moving vehicle drives on, a pedestrian beside / near / behind / ahead of a walking one walks along,
+    anything else stands still (a vehicle: parked)."""
+    for ag in scene.agents:
+        if ag.steps or ag.implied:
+            continue
+        placer = next((o for o in scene.agents if o.start_of == ag.id), None)
+        if placer is None:
+            continue
+        moves = {s[0] for s in placer.steps} | {i[0] for i in placer.implied}
+        moving = bool(moves - {"static", "stop"})
+        if moving and ag.type == placer.type == "vehicle" and \
+                placer.start_relation in ("beside", "behind", "ahead", "oncoming", "crossing"):
+            ag.implied.append(("straight", None))
+        elif moving and ag.type == placer.type == "pedestrian" and "walk_sidewalk" in moves and \
+                placer.start_relation in ("beside", "near", "behind", "ahead"):
+            ag.implied.append(("walk_sidewalk", None))
+        else:
+            ag.implied.append(("static", None))
 
 
 def _guide(ag: AgentDraft, steps, movement: str, speed: float) -> str:
@@ -1634,6 +1684,12 @@ def actor_answer(record: dict, guide: str, planned: dict[str, dict]) -> dict:
                 kps = []
             else:
                 raise PlanError(f"{aid}: a pedestrian cannot '{intent.replace('_', ' ')}'")
+    walker = planned.get(start.get("of")) or {}
+    if typ == "pedestrian" and start.get("relation") == "beside" and [s[0] for s in steps] == ["walk_sidewalk"] \
+            and walker.get("type") == "pedestrian" and walker.get("movement") == "walk_sidewalk":
+        # "a man walks beside a woman": at her side all the way, not two walks that part at once
+        depend = [start["of"], "trajectory"]
+        kps = [{"type": 2, "point": "trajectory", "ahead": 0.0, "lateral": 0.7}]
     shadow = [k for k in kps if k.get("type") == 2 and k.get("point") == "trajectory"]
     if shadow and len(kps) > 1:
         kps = shadow[:1]  # following / walking with someone: their path is the whole plan

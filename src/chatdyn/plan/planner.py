@@ -448,12 +448,18 @@ def _relative_starts(scene: Scene, agent: dict, fp, rel: str, ref: ActorPlan | N
         fwd = np.array([math.cos(rh), math.sin(rh)])
         left = np.array([-fwd[1], fwd[0]])
         base = np.array([rx, ry])
+        # clear of the other's footprint (a car's side, not its centre line); gaps that pass the
+        # spawn checks of standing (0.3 m) and moving (0.8 m) actors
+        side = (ref.width + fp.width) / 2
+        along = (ref.length + fp.length) / 2
         if rel == "beside":
-            offs = [left * 0.55, -left * 0.55, left * 1.0]
+            # next to a vehicle: its kerb side first (where a pedestrian waits by a car)
+            first = -left if ref.kind == "vehicle" and g.traffic == "right" else left
+            offs = [first * (side + 0.35), -first * (side + 0.35), first * (side + 0.9), -first * (side + 0.9)]
         elif rel == "behind":
-            offs = [-fwd * 2.5, -fwd * 4.0, -fwd * 1.5]
+            offs = [-fwd * (along + gap) for gap in (2.0, 3.5, 1.0)]
         else:
-            offs = [fwd * 2.5, fwd * 4.0]
+            offs = [fwd * (along + gap) for gap in (2.0, 3.5)]
         out = []
         for o in offs:
             p = base + o
