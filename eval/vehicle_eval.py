@@ -4,7 +4,8 @@ robustness, ablations, feasibility, obstacles, throughput. Writes eval/results/v
   python eval/vehicle_eval.py [--weights-dir DIR] [--ablation-dir DIR2] [--n 256] [--out eval/results]
 
 DIR holds ours.msgpack (default: the shipped policy) and, when trained, xu / no_filter / direct /
-no_history .msgpack. DIR2 (optional) holds one equal-budget set (ours and its variants trained side
+no_history .msgpack; ours_beyond_grip.msgpack beside ours (the shipped pair by default) makes the
+"ours" rows the executor's two-policy tracking: plans that ask for more than the grip go to it. DIR2 (optional) holds one equal-budget set (ours and its variants trained side
 by side, `train_vehicle.py --variants ...`): the ablation table then comes from it, and Xu et al. is
 judged against the ours of the same budget. Held-out references use seeds disjoint from training
 and tuning.
@@ -27,7 +28,7 @@ import numpy as np
 from chatdyn.vehicle import dynamics as dyn
 from chatdyn.vehicle import env as E
 from chatdyn.vehicle import executor as X
-from chatdyn.vehicle.metrics import feasibility
+from chatdyn.vehicle.metrics import feasibility, plan_grip_demand
 from chatdyn.vehicle.references import Obstacles, add_noise, no_obstacles, random_obstacles, reference_set
 
 SPEEDS = (0, 5, 10, 20)
@@ -49,17 +50,31 @@ def share_over_lat_accel(f, limit: float) -> float:
     return float(np.mean(f["lat"][f["ok"]] > LAT_TOL * limit))
 CLASSICAL = ("pure_pursuit", "stanley", "lqr", "ilqr", "mpc")
 LEARNED = ("ours", "xu", "no_filter", "direct", "no_history", "v1_obs")
+BEYOND = "ours_beyond_grip"
 
 
 def load(weights_dir: Path | None, shipped_default: bool = True):
+    """Policies by name from DIR/<name>.msgpack, "ours" defaulting to the shipped tracker. With
+    "ours_beyond_grip" beside it (DIR's, or the shipped one beside the shipped tracker) "ours" is the
+    executor's pair: plans beyond grip go to that policy, as chatdyn.vehicle.executor does."""
     pols = {}
-    for name in LEARNED:
+    for name in (*LEARNED, BEYOND):
         path = (weights_dir / f"{name}.msgpack") if weights_dir else None
         if path is not None and path.exists():
             pols[name] = X.load_policy(path)
-        elif name == "ours" and shipped_default and X.WEIGHTS.exists():
-            pols[name] = X.load_policy(X.WEIGHTS)
+    if "ours" not in pols and shipped_default and X.WEIGHTS.exists():
+        pols["ours"] = X.load_policy(X.WEIGHTS)
+        if BEYOND not in pols and X.BEYOND_GRIP_WEIGHTS.exists():
+            pols[BEYOND] = X.load_policy(X.BEYOND_GRIP_WEIGHTS)
     return pols
+
+
+def beyond_grip_mask(refs) -> np.ndarray:
+    """Which references ask for more lateral acceleration than the grip (the executor's test)."""
+    xy, h, v, n = (np.asarray(a) for a in (refs.xy, refs.heading, refs.speed, refs.length))
+    lim = E.EnvConfig().limits.max_lat_accel
+    return np.array([plan_grip_demand(xy[i, :n[i], 0], xy[i, :n[i], 1], h[i, :n[i]], v[i, :n[i]]) > lim
+                     for i in range(len(n))])
 
 
 _CACHE: dict = {}
@@ -81,9 +96,19 @@ def run(name, pols, refs, obstacles=None, params=None):
     if name in CLASSICAL:
         fn = X.rollout_fn(name, E.EnvConfig(), ())
         return fn({}, refs, vp, obstacles, HORIZON - 1)
-    params_, meta = pols[name]
-    env_cfg, hidden = X.env_config(meta)
-    return X.rollout_fn("td3", env_cfg, hidden)(params_, refs, vp, obstacles, HORIZON - 1)
+    def learned(key):
+        params_, meta = pols[key]
+        env_cfg, hidden = X.env_config(meta)
+        return X.rollout_fn("td3", env_cfg, hidden)(params_, refs, vp, obstacles, HORIZON - 1)
+
+    frames = learned(name)
+    if name == "ours" and BEYOND in pols:
+        wide = beyond_grip_mask(refs)
+        if wide.any():  # as the executor does: those plans are tracked by the beyond-grip policy
+            other = learned(BEYOND)
+            frames = jax.tree.map(lambda a, b: jnp.where(wide.reshape((-1,) + (1,) * (a.ndim - 1)), b, a),
+                                  frames, other)
+    return frames
 
 
 def errors(frames, refs=None):
@@ -121,6 +146,8 @@ def main(argv=None) -> int:
     t_start = time.time()
     pols = load(args.weights_dir)
     abl_pols = load(args.ablation_dir, shipped_default=False) if args.ablation_dir else None
+    if abl_pols and "xu" in abl_pols and "xu" not in pols:  # the baseline row: DIR's xu, else DIR2's
+        pols["xu"] = abl_pols["xu"]
     skip = set(filter(None, args.skip.split(",")))
     names = [n for n in ("ours", "xu", *CLASSICAL) if (n in pols or n in CLASSICAL) and n not in skip]
     res = {"command": "python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv or sys.argv[1:])]),
@@ -196,6 +223,12 @@ def main(argv=None) -> int:
                 "pos": pos, "vel": vel, "p99_lat_accel": ff["p99_lat_accel"],
                 "share_over_lat_accel": share_over_lat_accel(ff, lim.max_lat_accel)}
     res["beyond_grip"] = stress
+    if BEYOND in pols:  # how many plans the executor's grip test hands to the beyond-grip policy
+        res["ours_pair"] = {
+            "held_out": {str(v): float(beyond_grip_mask(sets[v]).mean()) for v in SPEEDS},
+            "beyond_grip_sets": {str(v): float(beyond_grip_mask(reference_set(92_000 + v, args.n, HORIZON, v0=float(v),
+                                                                               min_len=HORIZON, uncapped_share=1.0)).mean())
+                                 for v in (10, 20)}}
 
     # 5. obstacles beside the path (v0 = 10): tracking error and min clearance, with / without the obstacles
     refs = sets[10]
@@ -258,6 +291,12 @@ def render(res, table) -> str:
         L.append(f"| {name} | " + " | ".join(fmt(e) for e in rows) + " |")
     for name, rows in PAPER.items():
         L.append(f"| paper: {name} | " + " | ".join(fmt(e) if e else "–" for e in rows) + " |")
+    if "ours_pair" in res:
+        pair = res["ours_pair"]
+        L += ["", "`ours` is the executor's pair of policies: plans that ask for more lateral acceleration than the "
+              "grip go to the beyond-grip policy (share of plans: held-out " +
+              ", ".join(f"{100 * x:.0f} %" for x in pair["held_out"].values()) + "; beyond-grip sets " +
+              ", ".join(f"{100 * x:.0f} %" for x in pair["beyond_grip_sets"].values()) + "), the rest to the tracker."]
     L += ["", "## Noise on the planned path (v0 = 10 m/s)", "",
           "| method | σ=0 | σ=0.01 | σ=0.03 | σ=0.03 vs clean plan |", "|---|---|---|---|---|"]
     for name, d in res["noise"].items():

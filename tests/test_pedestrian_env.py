@@ -157,3 +157,15 @@ def test_blown_up_step_is_frozen_counted_and_ends_the_episode(compiled_env):
     assert np.all(np.asarray(s2.metrics["blown_up"][1:]) == 0)
     np.testing.assert_array_equal(np.asarray(s2.pipeline_state.qpos[0]), np.asarray(s.pipeline_state.qpos[0]))
     assert np.isfinite(np.asarray(s2.obs)).all() and np.isfinite(np.asarray(s2.reward)).all()
+
+
+def test_reference_clock_waits_for_a_humanoid_that_falls_behind():
+    from chatdyn.pedestrian.env import advance_reference_clock
+
+    path = jnp.stack([jnp.arange(10.0), jnp.zeros(10)], -1)  # 1 m per frame along x
+    # next point 1 m ahead of the pelvis: on; 3 m ahead: wait; the end of the path holds
+    assert int(advance_reference_clock(jnp.int32(2), path, jnp.array([2.0, 0.0]), 2.0)) == 3
+    assert int(advance_reference_clock(jnp.int32(2), path, jnp.array([0.0, 0.0]), 2.0)) == 2
+    batch = advance_reference_clock(jnp.array([2, 2, 9], jnp.int32), jnp.stack([path] * 3),
+                                    jnp.array([[2.0, 0.0], [0.0, 0.0], [9.0, 0.0]]), 2.0)
+    assert batch.tolist() == [3, 2, 10]  # clock 10 reads the last point (clipped), as the observation does

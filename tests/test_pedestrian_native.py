@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "eval"))
 N_FRAMES = 64
 OPEN_LOOP_STEPS = 15
 BOUND_15 = 0.15  # m, pelvis gap after 15 open-loop steps (measured 0.08)
-FOLLOW_TOL = 0.03  # m, |mean following error native - MJX| over 8 paths (measured 0.009 of 0.12)
+FOLLOW_TOL = 0.03  # m, |mean following error native - MJX| over the paths up in both (measured 0.009 of 0.12)
 
 
 @pytest.fixture(scope="session")
@@ -210,8 +210,10 @@ def test_start_state_and_observation_match_env_reset(policy, mjx_open_loop):
     act = native._act_fn(policy.hidden, env.action_size, cfg.traj_points, cfg.traj_stride,
                          cfg.task_slots + cfg.task_kinds)
     stack = lambda f: np.stack([f(d) for d in ds]).astype(np.float32)  # noqa: E731
-    _, obs = act(policy.params, policy.obs_stats, stack(lambda d: d.xpos), stack(lambda d: d.xquat),
-                 stack(lambda d: d.cvel), stack(lambda d: d.subtree_com[1]), paths, np.int32(0))
+    _, obs, clock = act(policy.params, policy.obs_stats, stack(lambda d: d.xpos), stack(lambda d: d.xquat),
+                        stack(lambda d: d.cvel), stack(lambda d: d.subtree_com[1]), paths,
+                        np.zeros(len(paths), np.int32), np.bool_(True))
+    assert np.asarray(clock).tolist() == [0] * len(paths)  # frame 0 is observed at the path's start
     np.testing.assert_allclose(np.asarray(obs), start["obs"], atol=2e-4)
 
 
@@ -276,5 +278,9 @@ def test_closed_loop_follow_error_matches_mjx(closed_loop):
     np.testing.assert_allclose(nat_rec["qpos"][:, 0], mjx_rec["qpos"][:, 0], atol=1e-5)  # same starts
     print(f"mean follow error: MJX {e_mjx.mean():.4f} m, native {e_nat.mean():.4f} m; per path", e_mjx, e_nat)
     # contacts differ (native.py's module doc), so paths differ in detail; the policy must follow as well
-    assert abs(e_nat.mean() - e_mjx.mean()) < FOLLOW_TOL, (e_mjx, e_nat)
+    # where it stays up in both (a fall is chaotic: one path falling in one engine and not the other
+    # moves an 8-path mean by ~0.25 m), and fall about as often
+    up = ~nat_rec["fell"].any(axis=1) & ~mjx_rec["fell"].any(axis=1)
+    assert up.sum() >= 5, (nat_rec["fell"].any(axis=1), mjx_rec["fell"].any(axis=1))
+    assert abs(e_nat[up].mean() - e_mjx[up].mean()) < FOLLOW_TOL, (e_mjx, e_nat, up)
     assert nat_rec["fell"].any(axis=1).sum() <= mjx_rec["fell"].any(axis=1).sum() + 1

@@ -69,3 +69,29 @@ def test_shipped_policy_tracks():
     car = out.actor("car_0")
     err = np.hypot(np.array(car.frames["x"]) - car.trajectory.x, np.array(car.frames["y"]) - car.trajectory.y)
     assert np.isfinite(err).all() and err.mean() < 2.0
+
+
+def test_plans_beyond_grip_go_to_the_beyond_grip_policy():
+    from chatdyn.vehicle.dynamics import Limits
+
+    # the same bend, taken at 6 m/s (within grip) by car_0 and at 20 m/s (v^2 / r far beyond 8 m/s^2) by car_1
+    bend = [[0, 0], [25, 0], [35, 10], [35, 60]]
+    slow = ActorPlan(id="car_0", name="car", kind="vehicle", movement="turn_left",
+                     trajectory=keypoints_to_trajectory(bend, 6.0, 6.0, 10.0))
+    fast = ActorPlan(id="car_1", name="car", kind="vehicle", movement="turn_left",
+                     trajectory=keypoints_to_trajectory([[0, 20], [25, 20], [35, 30], [35, 80]], 20.0, 20.0, 4.0))
+    assert not X.exceeds_grip(slow.trajectory, Limits())[0]
+    wide, demand = X.exceeds_grip(fast.trajectory, Limits())
+    assert wide and demand > 8.0
+    p = ScenePlan(instruction="test", map="procedural", dt=0.1, actors=[slow, fast])
+    params, meta = X.load_policy(X.WEIGHTS) if X.WEIGHTS.exists() else (None, None)
+    if params is None or not X.BEYOND_GRIP_WEIGHTS.exists():
+        pytest.skip("no shipped TD3 weights")
+    out = X.track_plans([p])[0]
+    assert "policy" not in out.actor("car_0").extra["executor"]
+    assert out.actor("car_1").extra["executor"]["policy"] == "beyond_grip"
+    assert any(n.startswith("car_1:") and "beyond the tyres" in n for n in out.notes)
+    assert not any(n.startswith("car_0:") for n in out.notes)
+    # an explicitly given policy alone tracks everything (no hidden second policy)
+    alone = X.track_plans([p], params, "td3", meta)[0]
+    assert "policy" not in alone.actor("car_1").extra["executor"]

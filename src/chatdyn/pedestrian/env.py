@@ -62,6 +62,11 @@ class EnvConfig:
     # share of training episodes that follow a path from the planner's pedestrian plans (the env's
     # path_pool, see plan_paths.py) instead of a random smooth path; ignored without a pool
     plan_path_prob: float = 0.25
+    # Executor only (0 = off, as in training): the observed path waits while its point of the moment
+    # is more than this far from the pelvis, so a humanoid that cannot keep up with a plan (a run near
+    # the top of the speed range) sees targets within the lead it was trained on (episodes end at
+    # max_deviation) instead of ones ever further away, which it answers by falling.
+    max_lead: float = 0.0
 
 
 @jax.tree_util.register_dataclass
@@ -117,6 +122,15 @@ def random_path(key: jax.Array, cfg: EnvConfig, n: int, dt: float) -> tuple[jax.
     init = (speed_tgt[0], 0.0, 0.0, jnp.zeros(2))
     _, (pts, speeds) = jax.lax.scan(body, init, (speed_tgt, yaw_tgt))
     return jnp.concatenate([jnp.zeros((1, 2)), pts[:-1]]), jnp.concatenate([speed_tgt[:1], speeds[:-1]])
+
+
+def advance_reference_clock(t_ref: jax.Array, path: jax.Array, root_xy: jax.Array, max_lead: float) -> jax.Array:
+    """The observed path's next frame index: one on, unless that point is more than `max_lead` from
+    the pelvis (then it waits). Works on one env or, broadcast, on a batch (t_ref (B,), path (B, L, 2))."""
+    nxt = t_ref + 1
+    idx = jnp.clip(nxt, 0, path.shape[-2] - 1)
+    point = jnp.take_along_axis(path, idx[..., None, None].astype(jnp.int32), axis=-2)[..., 0, :]
+    return jnp.where(jnp.linalg.norm(point - root_xy, axis=-1) > max_lead, t_ref, nxt)
 
 
 def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -260,6 +274,8 @@ class PedestrianEnv:
         task_mask = jnp.zeros(self.cfg.task_kinds)
         info = {"t": t, "path": path, "fallen_start": fallen, "key": k_next, "task": task, "task_mask": task_mask,
                 "amp_feat": self._amp_feat(d), "truncation": jnp.zeros(())}
+        if self.cfg.max_lead > 0:
+            info["t_ref"] = t  # the observed path's clock (see EnvConfig.max_lead)
         metrics = {"task_reward": jnp.zeros(()), "deviation": jnp.zeros(()), "fell": jnp.zeros(()),
                    "blown_up": jnp.zeros(()), "qvel_clipped": jnp.zeros(())}
         return State(d, self._observe(d, path, t, task, task_mask), jnp.zeros(()), jnp.zeros(()), metrics, info)
@@ -290,7 +306,11 @@ class PedestrianEnv:
         done = fell | too_far | bad | trunc
         info = dict(state.info, t=t, amp_feat=self._amp_feat(d),
                     truncation=(trunc & ~(fell | too_far | bad)).astype(jnp.float32))
-        obs = self._observe(d, path, t, info["task"], info["task_mask"])
+        t_obs = t
+        if cfg.max_lead > 0:
+            t_obs = advance_reference_clock(state.info["t_ref"], path, d.xpos[1, :2], cfg.max_lead)
+            info["t_ref"] = t_obs
+        obs = self._observe(d, path, t_obs, info["task"], info["task_mask"])
         metrics = {"task_reward": task_reward, "deviation": dev, "fell": fell.astype(jnp.float32),
                    "blown_up": bad.astype(jnp.float32), "qvel_clipped": clipped.astype(jnp.float32)}
         return State(d, obs, task_reward, done.astype(jnp.float32), metrics, info)
@@ -304,4 +324,5 @@ def make_env(config: EnvConfig = EnvConfig(), library: MotionLibrary | None = No
     return PedestrianEnv(library, config, path_pool=path_pool)
 
 
-__all__ = ["EnvConfig", "State", "PedestrianEnv", "make_env", "random_path", "path_len_of", "body_velocities"]
+__all__ = ["EnvConfig", "State", "PedestrianEnv", "make_env", "random_path", "path_len_of", "body_velocities",
+           "advance_reference_clock"]

@@ -40,6 +40,9 @@ FPS = 30.0
 FRAME_MULTIPLE = 64
 MIN_BATCH = 4
 INIT_CLIPS = ("motions/isaaclab_amp/humanoid_walk.npz",)  # reference starts: a walking pose
+# m: the observed path waits while the humanoid is further than this behind it (EnvConfig.max_lead);
+# inside the 3 m at which the shipped policy's training episodes ended
+MAX_LEAD = 2.0
 
 
 @dataclass(frozen=True)
@@ -162,10 +165,11 @@ def _find_policy(params, weights) -> Policy:
     return load_policy(WEIGHTS)
 
 
-def rollout_env_config(env_config: EnvConfig, n_frames: int) -> EnvConfig:
-    """The training env without training-time start noise and terminations, for n_frames frames."""
+def rollout_env_config(env_config: EnvConfig, n_frames: int, max_lead: float | None = None) -> EnvConfig:
+    """The training env without training-time start noise and terminations, for n_frames frames; the
+    observed path waits for a humanoid that falls more than `max_lead` behind (default MAX_LEAD; 0: off)."""
     return dataclasses.replace(env_config, episode_steps=n_frames, fallen_init_prob=0.0, perturb_init_prob=0.0,
-                               max_deviation=1e9)
+                               max_deviation=1e9, max_lead=MAX_LEAD if max_lead is None else max_lead)
 
 
 @lru_cache(maxsize=8)

@@ -35,7 +35,7 @@ import numpy as np
 from chatdyn.errors import ChatDynError, PlanError
 from chatdyn.pedestrian import features as Fe
 from chatdyn.pedestrian import humanoid as H
-from chatdyn.pedestrian.env import EnvConfig, body_velocities
+from chatdyn.pedestrian.env import EnvConfig, advance_reference_clock, body_velocities
 
 _BAD_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
                  mujoco.mjtWarning.mjWARN_BADQACC)
@@ -156,9 +156,11 @@ def start_states(env: NativeEnv, paths: np.ndarray, keys: jax.Array) -> tuple[np
 # -- observation + policy ---------------------------------------------------------------------------
 @lru_cache(maxsize=8)
 def _act_fn(hidden: tuple[int, ...], action_size: int, traj_points: int, traj_stride: int, task_size: int,
-            low_key: tuple | None = None):
-    """jit(params, stats, xpos, xquat, cvel, root_com, paths, t) -> policy mean actions (B, nu): the env's
-    _observe on the MjData arrays (world body included, as in mjx.Data), normalised, through the MLP."""
+            low_key: tuple | None = None, max_lead: float = 0.0):
+    """jit(params, stats, xpos, xquat, cvel, root_com, paths, clock, first) -> (policy mean actions (B, nu),
+    observations, clock): the env's _observe on the MjData arrays (world body included, as in mjx.Data),
+    normalised, through the MLP. `clock` (B,) is each pedestrian's observed-path frame, advanced here as
+    PedestrianEnv.step advances it (unless `first`: frame 0 is observed at 0)."""
     from chatdyn.pedestrian.executor import make_actor
 
     actor = make_actor(hidden, action_size, low_key)
@@ -173,9 +175,11 @@ def _act_fn(hidden: tuple[int, ...], action_size: int, traj_points: int, traj_st
         return jnp.concatenate([prop, pts, jnp.zeros(task_size)])  # task slots and mask: zeros, as in reset
 
     @jax.jit
-    def act(params, stats, xpos, xquat, cvel, root_com, paths, t):
-        obs = jax.vmap(observe, in_axes=(0, 0, 0, 0, 0, None))(xpos, xquat, cvel, root_com, paths, t)
-        return actor(params, stats, obs), obs
+    def act(params, stats, xpos, xquat, cvel, root_com, paths, clock, first):
+        nxt = advance_reference_clock(clock, paths, xpos[:, 1, :2], max_lead) if max_lead > 0 else clock + 1
+        clock = jnp.where(first, clock, nxt)
+        obs = jax.vmap(observe)(xpos, xquat, cvel, root_com, paths, clock)
+        return actor(params, stats, obs), obs, clock
 
     return act
 
@@ -254,7 +258,7 @@ def _rollout(policy, paths, n_frames: int, key) -> tuple[dict, np.ndarray]:
     # batch padded to a power of two so a scene of 3 and one of 4 share the compiled policy call
     b = 1 << (n - 1).bit_length()
     act = _act_fn(policy.hidden, env.action_size, cfg.traj_points, cfg.traj_stride, cfg.task_slots + cfg.task_kinds,
-                  policy.low_key)
+                  policy.low_key, cfg.max_lead)
     path_dev = jnp.asarray(np.concatenate([paths, np.repeat(paths[:1], b - n, 0)]))
     nb = m.nbody
     xpos, xquat = np.zeros((b, nb, 3), np.float32), np.zeros((b, nb, 4), np.float32)
@@ -275,10 +279,11 @@ def _rollout(policy, paths, n_frames: int, key) -> tuple[dict, np.ndarray]:
 
     record(0)
     scale = np.float32(cfg.action_scale)
+    clock = jnp.zeros(b, jnp.int32)  # as PedestrianEnv: the frame index, or with max_lead the waiting clock
     for t in range(n_frames - 1):
         for i, d in enumerate(datas + [datas[0]] * (b - n)):
             xpos[i], xquat[i], cvel[i], com[i] = d.xpos, d.xquat, d.cvel, d.subtree_com[1]
-        a, _ = act(policy.tree(), policy.obs_stats, xpos, xquat, cvel, com, path_dev, np.int32(t))
+        a, _, clock = act(policy.tree(), policy.obs_stats, xpos, xquat, cvel, com, path_dev, clock, np.bool_(t == 0))
         target = env.act_mid + env.act_half * scale * np.clip(np.asarray(a)[:n], -1.0, 1.0)
         for i, d in enumerate(datas):
             blown[i, t + 1] = control_step(env, d, backups[i], target[i])

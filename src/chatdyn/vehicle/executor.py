@@ -6,6 +6,12 @@ calls. The batch is split over the visible devices (chatdyn.parallel; one device
 Each vehicle actor gains
 `frames` = {"t", "x", "y", "heading", "speed", "steer", "accel"}: the executed bicycle-model
 states, one per planned frame (frame 0 is the plan's first frame); `trajectory` stays as planned.
+
+Two shipped TD3 policies share the work: the tracker (trained with a small termination penalty: the
+closest tracking of plans a car can drive) and a beyond-grip policy (a large one: it never gives up
+on a plan). A plan whose speeds ask for more lateral acceleration in its bends than the tyres give
+(`metrics.plan_grip_demand` above `Limits.max_lat_accel`; the planner's own plans never do) goes to the
+second, with a note saying so; the tracker would leave such a path rather than lag behind it.
 """
 
 from __future__ import annotations
@@ -26,9 +32,11 @@ from ..rl import normalize
 from ..schema import ScenePlan
 from . import baselines as B
 from . import env as E
+from .metrics import plan_grip_demand
 from .references import pad_trajectory, stack
 
 WEIGHTS = Path(__file__).parent / "weights" / "td3_tracker.msgpack"
+BEYOND_GRIP_WEIGHTS = Path(__file__).parent / "weights" / "td3_beyond_grip.msgpack"
 FRAME_BUCKETS = (64, 128, 256, 512, 1024, 2048, 4096)
 
 
@@ -104,15 +112,27 @@ def _rollout_fn(controller: str, env_cfg: E.EnvConfig, hidden: tuple, devices: t
     return batched
 
 
+def exceeds_grip(traj, limits) -> tuple[bool, float]:
+    """(whether the planned trajectory asks for more than the grip, its peak demand in m/s^2)."""
+    demand = plan_grip_demand(traj.x, traj.y, traj.heading, traj.speed)
+    return limits.max_lat_accel > 0 and demand > limits.max_lat_accel, demand
+
+
 def track_plans(plans: list[ScenePlan], params: dict | None = None, controller: str = "td3",
-                meta: dict | None = None, devices: int | None = None) -> list[ScenePlan]:
+                meta: dict | None = None, devices: int | None = None,
+                beyond_grip: tuple[dict, dict] | None = None) -> list[ScenePlan]:
     """Execute every vehicle of every plan; returns new plans (inputs untouched). Pedestrians are
     left as planned and each plan that has any gets a note saying they were not executed here.
-    The batch is split over `devices` (a count; None = all visible, or the active default device)."""
+    The batch is split over `devices` (a count; None = all visible, or the active default device).
+
+    With the shipped policy (params None) vehicles whose plans exceed the grip are tracked by the
+    shipped beyond-grip policy; `beyond_grip` = (params, meta) names another one for that."""
     if controller != "td3" and controller not in B.CONTROLLERS:
         raise PlanError(f"unknown vehicle controller {controller!r}; choose td3 or one of {sorted(B.CONTROLLERS)}")
     if controller == "td3" and params is None:
         params, meta = load_policy()
+        if beyond_grip is None and BEYOND_GRIP_WEIGHTS.exists():
+            beyond_grip = load_policy(BEYOND_GRIP_WEIGHTS)
     if controller == "td3" and meta is None:
         raise PlanError("track_plans: pass the policy's meta (its training config) together with params")
     env_cfg, hidden = env_config(meta)
@@ -133,6 +153,39 @@ def track_plans(plans: list[ScenePlan], params: dict | None = None, controller: 
             raise PlanError(f"plan {pi} actor {a.id}: dt {a.trajectory.dt:g} s, the vehicle executor runs at "
                             f"{env_cfg.limits.dt:g} s")
     horizon = _bucket(max(len(a.trajectory) for _, _, a in jobs), FRAME_BUCKETS)
+    groups = [(jobs, params if controller == "td3" else {}, env_cfg, hidden, "main")]
+    if controller == "td3" and beyond_grip is not None:
+        demand = {id(a): exceeds_grip(a.trajectory, env_cfg.limits) for _, _, a in jobs}
+        wide = [j for j in jobs if demand[id(j[2])][0]]
+        if wide:
+            bg_cfg, bg_hidden = env_config(beyond_grip[1])
+            groups = [([j for j in jobs if not demand[id(j[2])][0]], params, env_cfg, hidden, "main"),
+                      (wide, beyond_grip[0], bg_cfg, bg_hidden, "beyond_grip")]
+            for pi, _, a in wide:
+                out[pi].notes.append(f"{a.id}: its planned speeds ask for up to {demand[id(a)][1]:.1f} m/s^2 of "
+                                     f"lateral acceleration in bends, beyond the tyres' {env_cfg.limits.max_lat_accel:g}"
+                                     " m/s^2: tracked by the beyond-grip policy, which runs wide and catches up")
+    for group, policy_params, cfg, hid, role in groups:
+        if not group:
+            continue
+        frames = _rollout_jobs(group, horizon, controller, policy_params, cfg, hid, devices)
+        for j, (pi, ai, a) in enumerate(group):
+            m = len(a.trajectory)
+            f = {k: np.round(np.asarray(frames[k][j, :m], np.float64), 4).tolist()
+                 for k in ("x", "y", "heading", "speed", "steer", "accel")}
+            f["accel"][0] = 0.0
+            a.frames = {"t": np.round(a.trajectory.t, 4).tolist(), **f}
+            info = {"kind": "vehicle", "controller": controller,
+                    "mean_pos_err": round(float(np.mean(frames["pos_err"][j, 1:m])), 4),
+                    "mean_vel_err": round(float(np.mean(frames["vel_err"][j, 1:m])), 4)}
+            if role != "main":
+                info["policy"] = role
+            a.extra = {**a.extra, "executor": info}
+    return out
+
+
+def _rollout_jobs(jobs, horizon, controller, policy_params, env_cfg, hidden, devices) -> dict:
+    """Host frames (padded batch, horizon) of the vehicles of `jobs` in one batched rollout."""
     devs = par.devices(devices)
     n = par.padded_size(max(8, 1 << (len(jobs) - 1).bit_length()), len(devs))
     refs = [pad_trajectory(a.trajectory, horizon) for _, _, a in jobs]
@@ -140,16 +193,6 @@ def track_plans(plans: list[ScenePlan], params: dict | None = None, controller: 
     vparams = np.stack([vehicle_params(a.length, a.width) for _, _, a in jobs] + [vehicle_params(4.5, 1.8)] * (n - len(jobs)))
     fn = _rollout_fn(controller, env_cfg, hidden, tuple(devs))
     mesh = par.make_mesh(devs)
-    policy = par.replicate(params if controller == "td3" else {}, mesh)
+    policy = par.replicate(policy_params, mesh)
     refs, vparams = par.shard(stack(refs), mesh), par.shard(np.asarray(vparams), mesh)
-    frames = par.to_host(fn(policy, refs, vparams, None, horizon - 1))
-    for j, (pi, ai, a) in enumerate(jobs):
-        m = len(a.trajectory)
-        f = {k: np.round(np.asarray(frames[k][j, :m], np.float64), 4).tolist()
-             for k in ("x", "y", "heading", "speed", "steer", "accel")}
-        f["accel"][0] = 0.0
-        a.frames = {"t": np.round(a.trajectory.t, 4).tolist(), **f}
-        a.extra = {**a.extra, "executor": {"kind": "vehicle", "controller": controller,
-                                           "mean_pos_err": round(float(np.mean(frames["pos_err"][j, 1:m])), 4),
-                                           "mean_vel_err": round(float(np.mean(frames["vel_err"][j, 1:m])), 4)}}
-    return out
+    return par.to_host(fn(policy, refs, vparams, None, horizon - 1))

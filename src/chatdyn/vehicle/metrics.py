@@ -24,3 +24,18 @@ def feasibility(x, y, heading, speed, dt=0.1):
     return {"max_curvature": float(np.max(kappa)), "p99_curvature": float(np.percentile(kappa[ok], 99)),
             "max_lat_accel": float(np.max(lat)), "p99_lat_accel": float(np.percentile(lat[ok], 99)),
             "max_slip": float(np.max(slip)), "curv": kappa, "lat": lat, "ok": ok}
+
+
+def plan_grip_demand(x, y, heading, speed, smooth: int = 2) -> float:
+    """Peak lateral acceleration (m/s^2) one planned track asks for: v^2 x path curvature, the
+    curvature from the plan's own headings over its arc length, averaged over +-`smooth` steps. A
+    plan's headings are its path tangents, so noise on its positions does not count as demand."""
+    x, y, heading, speed = (np.asarray(a, np.float64).reshape(-1) for a in (x, y, heading, speed))
+    if len(x) < 3:
+        return 0.0
+    seg = np.hypot(np.diff(x), np.diff(y))
+    moving = seg > 0.05  # below 0.5 m/s a step's heading change says nothing about grip
+    kappa = np.where(moving, np.abs(np.diff(np.unwrap(heading))) / np.maximum(seg, 0.05), 0.0)
+    if smooth and len(kappa) > 2 * smooth:
+        kappa = np.convolve(kappa, np.ones(2 * smooth + 1) / (2 * smooth + 1), mode="same")
+    return float(np.max(speed[1:] ** 2 * kappa))
