@@ -155,16 +155,16 @@ def track_plans(plans: list[ScenePlan], params: dict | None = None, controller: 
     horizon = _bucket(max(len(a.trajectory) for _, _, a in jobs), FRAME_BUCKETS)
     groups = [(jobs, params if controller == "td3" else {}, env_cfg, hidden, "main")]
     if controller == "td3" and beyond_grip is not None:
-        demand = {id(a): exceeds_grip(a.trajectory, env_cfg.limits) for _, _, a in jobs}
-        wide = [j for j in jobs if demand[id(j[2])][0]]
-        if wide:
+        demand = [exceeds_grip(a.trajectory, env_cfg.limits) for _, _, a in jobs]
+        if any(wide for wide, _ in demand):
             bg_cfg, bg_hidden = env_config(beyond_grip[1])
-            groups = [([j for j in jobs if not demand[id(j[2])][0]], params, env_cfg, hidden, "main"),
-                      (wide, beyond_grip[0], bg_cfg, bg_hidden, "beyond_grip")]
-            for pi, _, a in wide:
-                out[pi].notes.append(f"{a.id}: its planned speeds ask for up to {demand[id(a)][1]:.1f} m/s^2 of "
-                                     f"lateral acceleration in bends, beyond the tyres' {env_cfg.limits.max_lat_accel:g}"
-                                     " m/s^2: tracked by the beyond-grip policy, which runs wide and catches up")
+            groups = [([j for j, (w, _) in zip(jobs, demand) if not w], params, env_cfg, hidden, "main"),
+                      ([j for j, (w, _) in zip(jobs, demand) if w], beyond_grip[0], bg_cfg, bg_hidden, "beyond_grip")]
+            for (pi, _, a), (wide, peak) in zip(jobs, demand):
+                if wide:
+                    out[pi].notes.append(f"{a.id}: its planned speeds ask for up to {peak:.1f} m/s^2 of lateral "
+                                         f"acceleration in bends, beyond the tyres' {env_cfg.limits.max_lat_accel:g} "
+                                         "m/s^2: tracked by the beyond-grip policy, which runs wide and catches up")
     for group, policy_params, cfg, hid, role in groups:
         if not group:
             continue
