@@ -90,6 +90,12 @@ SCENES = [
     ("The car in front stops suddenly and the car behind brakes.",
      {"car_0": ("stop", "none", None), "car_1": ("yield", "behind", "car_0")}),
     ("A car stops and the car behind it brakes.", {"car_0": ("stop", "none", None), "car_1": ("yield", "behind", "car_0")}),
+    ("The truck stops and the car behind it overtakes.",
+     {"truck_0": ("stop", "none", None), "car_0": ("overtake", "behind", "truck_0")}),
+    ("A car turns left in front of an oncoming truck.",
+     {"car_0": ("turn_left", "none", None), "truck_0": ("straight", "oncoming", "car_0")}),
+    ("A police car overtakes two cars.", {"car_0": ("overtake", "behind", "car_1"), "car_1": ("straight", "none", None),
+                                          "car_2": ("straight", "none", None)}),
 ]
 
 

@@ -1071,33 +1071,7 @@ class Understanding:
         targets_seen = []
         for owner in owners:
             ag = self.scene.get(owner)
-            for _, intent, target in sorted(movements, key=lambda r: r[0]):
-                tid = None
-                if target is not None:
-                    tids = [t for t in self.resolve(target, "object") if t != owner]
-                    tid = tids[0] if tids else None
-                    if target.kind == "each_other":
-                        others = [o for o in owners if o != owner] or [t for t in self.last_subject if t != owner]
-                        if owner != owners[0]:
-                            continue  # one pair entry for "push each other"
-                        tid = others[0] if others else None
-                    if tid is None:
-                        raise PlanError(f"cannot tell who '{target.surface}' is in clause '{clause_text}'")
-                    targets_seen.append(tid)
-                self._add_step(ag, intent, tid, clause_text)
-                found = True
-            if speed > 0:
-                ag.speed_factor = max(ag.speed_factor, 1.5)
-                found = found or bool(movements) or bool(ag.steps)
-            if slow_manner:
-                ag.speed_factor = min(ag.speed_factor, 0.6)
-                found = found or bool(ag.steps) or bool(movements)
-            if run:
-                ag.run = True
-            for bh in behaviors:
-                if bh not in ag.behaviors:
-                    ag.behaviors.append(bh)
-                found = True
+            # where it starts first: a movement may refer to it ("the car behind it overtakes")
             for intent, target in placement:
                 tid = None
                 if target is not None:
@@ -1112,6 +1086,40 @@ class Understanding:
                             tid = others[0]
                     if tid is not None or intent in ("oncoming", "crossing"):
                         ag.start_relation, ag.start_of = intent, tid
+            for _, intent, target in sorted(movements, key=lambda r: r[0]):
+                tid = None
+                if target is not None:
+                    tids = [t for t in self.resolve(target, "object") if t != owner]
+                    tid = tids[0] if tids else None
+                    if target.kind == "each_other":
+                        others = [o for o in owners if o != owner] or [t for t in self.last_subject if t != owner]
+                        if owner != owners[0]:
+                            continue  # one pair entry for "push each other"
+                        tid = others[0] if others else None
+                    if tid is None:
+                        raise PlanError(f"cannot tell who '{target.surface}' is in clause '{clause_text}'")
+                    targets_seen.append(tid)
+                self._add_step(ag, intent, tid, clause_text)
+                if target is not None and intent in ("overtake", "follow", "yield") and len(tids) > 1:
+                    # "overtakes two cars": the rest of the group plays the part of the first
+                    role = self.scene.get(tid).implied[-1:] if tid in tids else []
+                    for other in tids[1:]:
+                        o = self.scene.get(other)
+                        if not o.steps and not o.implied:
+                            o.implied.extend(role)
+                found = True
+            if speed > 0:
+                ag.speed_factor = max(ag.speed_factor, 1.5)
+                found = found or bool(movements) or bool(ag.steps)
+            if slow_manner:
+                ag.speed_factor = min(ag.speed_factor, 0.6)
+                found = found or bool(ag.steps) or bool(movements)
+            if run:
+                ag.run = True
+            for bh in behaviors:
+                if bh not in ag.behaviors:
+                    ag.behaviors.append(bh)
+                found = True
         if not found and not movements and not behaviors and placement and owners:
             # "a bus is in the right lane", "there is a car behind the truck": present, not moving
             for owner in owners:
@@ -1186,6 +1194,8 @@ class Understanding:
             ag.steps.append(("pull_over", target, {"pick_up": True}))
             sc.get(target).implied.append(("static", None))
             return
+        if intent in ("overtake", "follow") and target is None and ag.start_relation == "behind" and ag.start_of:
+            target = ag.start_of  # "the car behind it overtakes": the one it starts behind
         if intent in ("overtake", "follow", "yield") and target is not None:
             tgt = sc.get(target)
             if intent == "overtake":
@@ -1452,11 +1462,19 @@ def _untangle(scene: SceneDraft) -> None:
         other = scene.get(ag.start_of) if ag.start_of else None
         if other is None or other.start_of != ag.id:
             continue
-        if ag.start_relation != {"ahead": "behind", "behind": "ahead"}.get(other.start_relation, other.start_relation):
+        if ag.start_relation == {"ahead": "behind", "behind": "ahead"}.get(other.start_relation, other.start_relation):
+            ag.start_relation, ag.start_of = "none", None  # `ag` comes first in mention order
+        elif {ag.start_relation, other.start_relation} & {"oncoming", "crossing"} and \
+                not {ag.start_relation, other.start_relation} <= {"oncoming", "crossing"}:
+            # "a car turns left in front of an oncoming truck": the direction the other comes from
+            # says more than "in front of" (across its path); keep that one
+            keep_other = other.start_relation in ("oncoming", "crossing")
+            drop = ag if keep_other else other
+            drop.start_relation, drop.start_of = "none", None
+        else:
             raise PlanError(f"{ag.id} ({ag.name}) starts {ag.start_relation.replace('_', ' ')} {other.id} and "
                             f"{other.id} ({other.name}) starts {other.start_relation.replace('_', ' ')} {ag.id}: "
                             "the two placements contradict each other")
-        ag.start_relation, ag.start_of = "none", None  # `ag` comes first in mention order
     targets = {a.id: {s[1] for s in a.steps if s[1]} for a in scene.agents}
     for ag in scene.agents:
         of = ag.start_of
@@ -1473,9 +1491,13 @@ def _imply_from_placements(scene: SceneDraft) -> None:
     """An agent named only as where another one starts ("a car drives next to a truck", "a man stands
     next to a car") does what fits that role: a vehicle beside, behind, ahead of, oncoming or crossing a
     moving vehicle drives on, a pedestrian beside / near / behind / ahead of a walking one walks along,
-    anything else stands still (a vehicle: parked)."""
+    anything else stands still (a vehicle: parked). A vehicle only said to be oncoming or coming from a
+    side drives on."""
     for ag in scene.agents:
         if ag.steps or ag.implied:
+            continue
+        if ag.type == "vehicle" and ag.start_relation in ("oncoming", "crossing"):
+            ag.implied.append(("straight", None))  # "an oncoming truck", "a car from the left": it drives
             continue
         placer = next((o for o in scene.agents if o.start_of == ag.id), None)
         if placer is None:
