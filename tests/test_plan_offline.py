@@ -94,6 +94,8 @@ SCENES = [
      {"truck_0": ("stop", "none", None), "car_0": ("overtake", "behind", "truck_0")}),
     ("A car turns left in front of an oncoming truck.",
      {"car_0": ("turn_left", "none", None), "truck_0": ("straight", "oncoming", "car_0")}),
+    ("A child runs across the street in front of a car.",
+     {"ped_0": ("cross_road", "ahead", "car_0"), "car_0": ("straight", "none", None)}),
     ("A police car overtakes two cars.", {"car_0": ("overtake", "behind", "car_1"), "car_1": ("straight", "none", None),
                                           "car_2": ("straight", "none", None)}),
 ]
@@ -104,6 +106,19 @@ def test_roles_positions_and_sides(text, want):
     _, ans = _movements(text)
     got = {a["id"]: (a["movement"], a["start"]["relation"], a["start"]["of"]) for a in ans["agents"]}
     assert got == want
+
+
+def test_crossing_in_front_of_a_car_starts_on_the_kerb_ahead_of_it():
+    from chatdyn.map import load_map
+    from chatdyn.plan.planner import plan_scene
+
+    plan = plan_scene("A boy runs across the road in front of a car that brakes hard.", load_map("procedural:intersection"),
+                      seed=0)
+    boy, car = ({a.id: a for a in plan.actors}[k].trajectory for k in ("ped_0", "car_0"))
+    fwd = np.array([np.cos(car.heading[0]), np.sin(car.heading[0])])
+    ahead = float(np.dot([boy.x[0] - car.x[0], boy.y[0] - car.y[0]], fwd))
+    assert 10.0 < ahead < 40.0  # in front of the car, with room to brake
+    assert np.min(np.hypot(boy.x - car.x, boy.y - car.y)) > 2.0  # and it does not run him over
 
 
 def test_walking_beside_someone_stays_beside_them():

@@ -1491,8 +1491,8 @@ def _imply_from_placements(scene: SceneDraft) -> None:
     """An agent named only as where another one starts ("a car drives next to a truck", "a man stands
     next to a car") does what fits that role: a vehicle beside, behind, ahead of, oncoming or crossing a
     moving vehicle drives on, a pedestrian beside / near / behind / ahead of a walking one walks along,
-    anything else stands still (a vehicle: parked). A vehicle only said to be oncoming or coming from a
-    side drives on."""
+    a vehicle someone crosses in front of drives on, anything else stands still (a vehicle: parked). A
+    vehicle only said to be oncoming or coming from a side drives on."""
     for ag in scene.agents:
         if ag.steps or ag.implied:
             continue
@@ -1506,6 +1506,11 @@ def _imply_from_placements(scene: SceneDraft) -> None:
         moving = bool(moves - {"static", "stop"})
         if moving and ag.type == placer.type == "vehicle" and \
                 placer.start_relation in ("beside", "behind", "ahead", "oncoming", "crossing"):
+            ag.implied.append(("straight", None))
+        elif ag.type == "vehicle" and placer.type == "pedestrian" and "cross_road" in moves and \
+                placer.start_relation == "ahead":
+            # "a child runs across the road in front of a car": the car drives; the planner's
+            # collision re-timing makes it wait for the child
             ag.implied.append(("straight", None))
         elif moving and ag.type == placer.type == "pedestrian" and "walk_sidewalk" in moves and \
                 placer.start_relation in ("beside", "near", "behind", "ahead"):
