@@ -71,27 +71,37 @@ def test_shipped_policy_tracks():
     assert np.isfinite(err).all() and err.mean() < 2.0
 
 
-def test_plans_beyond_grip_go_to_the_beyond_grip_policy():
+BEND = [[0, 0], [25, 0], [35, 10], [35, 60]]
+
+
+def _bend_plan():
+    """The same bend taken at 6 m/s (within grip) by car_0 and at 20 m/s (v^2 / r far beyond 8 m/s^2) by car_1."""
+    slow = ActorPlan(id="car_0", name="car", kind="vehicle", movement="turn_left",
+                     trajectory=keypoints_to_trajectory(BEND, 6.0, 6.0, 10.0))
+    fast = ActorPlan(id="car_1", name="car", kind="vehicle", movement="turn_left",
+                     trajectory=keypoints_to_trajectory([[x, y + 20] for x, y in BEND], 20.0, 20.0, 4.0))
+    return ScenePlan(instruction="test", map="procedural", dt=0.1, actors=[slow, fast])
+
+
+def test_grip_test_tells_a_bend_beyond_grip():
     from chatdyn.vehicle.dynamics import Limits
 
-    # the same bend, taken at 6 m/s (within grip) by car_0 and at 20 m/s (v^2 / r far beyond 8 m/s^2) by car_1
-    bend = [[0, 0], [25, 0], [35, 10], [35, 60]]
-    slow = ActorPlan(id="car_0", name="car", kind="vehicle", movement="turn_left",
-                     trajectory=keypoints_to_trajectory(bend, 6.0, 6.0, 10.0))
-    fast = ActorPlan(id="car_1", name="car", kind="vehicle", movement="turn_left",
-                     trajectory=keypoints_to_trajectory([[0, 20], [25, 20], [35, 30], [35, 80]], 20.0, 20.0, 4.0))
-    assert not X.exceeds_grip(slow.trajectory, Limits())[0]
-    wide, demand = X.exceeds_grip(fast.trajectory, Limits())
+    p = _bend_plan()
+    assert not X.exceeds_grip(p.actor("car_0").trajectory, Limits())[0]
+    wide, demand = X.exceeds_grip(p.actor("car_1").trajectory, Limits())
     assert wide and demand > 8.0
-    p = ScenePlan(instruction="test", map="procedural", dt=0.1, actors=[slow, fast])
-    params, meta = X.load_policy(X.WEIGHTS) if X.WEIGHTS.exists() else (None, None)
-    if params is None or not X.BEYOND_GRIP_WEIGHTS.exists():
-        pytest.skip("no shipped TD3 weights")
+    assert not X.exceeds_grip(p.actor("car_1").trajectory, Limits(max_lat_accel=0.0))[0]  # grip off: no test
+
+
+@pytest.mark.skipif(not (X.WEIGHTS.exists() and X.BEYOND_GRIP_WEIGHTS.exists()), reason="no shipped TD3 weights")
+def test_plans_beyond_grip_go_to_the_beyond_grip_policy():
+    p = _bend_plan()
     out = X.track_plans([p])[0]
     assert "policy" not in out.actor("car_0").extra["executor"]
     assert out.actor("car_1").extra["executor"]["policy"] == "beyond_grip"
     assert any(n.startswith("car_1:") and "beyond the tyres" in n for n in out.notes)
     assert not any(n.startswith("car_0:") for n in out.notes)
     # an explicitly given policy alone tracks everything (no hidden second policy)
+    params, meta = X.load_policy(X.WEIGHTS)
     alone = X.track_plans([p], params, "td3", meta)[0]
     assert "policy" not in alone.actor("car_1").extra["executor"]

@@ -99,9 +99,6 @@ def main(argv=None) -> int:
         configs = {v: apply_overrides(c, args.set) for v, c in configs.items()}
     except ValueError as e:
         raise SystemExit(f"--set: {e}") from None
-    shared = {v: dataclasses.replace(c, env=None) for v, c in configs.items()}
-    if len(set(map(repr, shared.values()))) > 1:
-        raise SystemExit("variants trained together differ outside their env settings; use --set for those")
     cfg = configs[names[0]]
     logf = open(args.log, "a") if args.log else None
     tag = ",".join(names)

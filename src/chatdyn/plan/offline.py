@@ -347,6 +347,7 @@ def normalise(text: str) -> str:
     return _second_by_position(t)
 
 
+_AS_PLACEMENT = {"behind": "behind", "in front": "in front of", "ahead": "ahead of"}  # the placement patterns' words
 _BY_POSITION = re.compile(r"\bthe (\w+) (behind|in front|ahead)( of)?( it| him| her| them)?\b(?!\s+(?:of|the|a|an|his|her|their)\b)")
 
 
@@ -357,8 +358,7 @@ def _second_by_position(t: str) -> str:
         noun, where, pronoun = m.group(1), m.group(2), m.group(4)
         if not re.search(rf"\b{noun}\b", t[: m.start()]):
             return m.group(0)  # the first of its kind: 'the car in front stops' introduces it
-        return f"another {noun} {'in front of' if where == 'in front' else where + ' of' if where == 'ahead' else where}" \
-               f"{pronoun or ' it'}"
+        return f"another {noun} {_AS_PLACEMENT[where]}{pronoun or ' it'}"
     return _BY_POSITION.sub(repl, t)
 
 

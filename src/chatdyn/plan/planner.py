@@ -448,15 +448,11 @@ def _relative_starts(scene: Scene, agent: dict, fp, rel: str, ref: ActorPlan | N
         fwd = np.array([math.cos(rh), math.sin(rh)])
         left = np.array([-fwd[1], fwd[0]])
         base = np.array([rx, ry])
-        if rel == "ahead" and ref.kind == "vehicle" and agent["movement"] == "cross_road":
+        if rel == "ahead" and ref.kind == "vehicle" and agent["movement"] == "cross_road" and g.kind_ids("sidewalk"):
             # "a child runs across the road in front of a car": from the kerb some way ahead of it
             out = []
             for ahead in (18.0, 24.0, 12.0, 30.0):
-                p = base + fwd * ((ref.length + fp.length) / 2 + ahead)
-                try:
-                    m = g.nearest_lane(p, None, kinds=("sidewalk",))
-                except Exception:  # a map without sidewalks: the other candidates
-                    break
+                m = g.nearest_lane(base + fwd * ((ref.length + fp.length) / 2 + ahead), None, kinds=("sidewalk",))
                 s_ = min(max(float(m.s), 0.0), float(g.lanes[m.lane].length))
                 xy, h = g.to_xy(m.lane, s_, 0.0)
                 out.append(kp.Cursor(m.lane, s_, 1, np.asarray(xy, float), float(h)))
