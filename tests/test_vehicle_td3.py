@@ -33,7 +33,7 @@ def test_tiny_train_learns_checkpoints_and_resumes(tmp_path):
 @pytest.mark.slow
 def test_variants_train_side_by_side(tmp_path):
     base = td3.CONFIGS["tiny"]
-    cfg = dataclasses.replace(base, iterations=20)
+    cfg = dataclasses.replace(base, iterations=20, select_best=True, eval_every=1)
     envs = {"ours": cfg.env,
             "xu": dataclasses.replace(cfg.env, history=False, pad_history=True, action_mode="direct", alpha=0.0)}
     params, out = td3.make_train(cfg, log=lambda *_: None, envs=envs)(jax.random.PRNGKey(0))
@@ -43,6 +43,23 @@ def test_variants_train_side_by_side(tmp_path):
     assert np.isfinite(last["ours/eval_pos_err"]) and np.isfinite(last["xu/eval_pos_err"])
     a, b = (jax.tree.leaves(params[k]["actor"]) for k in ("ours", "xu"))
     assert any(float(np.max(np.abs(np.asarray(x) - np.asarray(y)))) > 0 for x, y in zip(a, b))
+    # select_best: each variant ships the actor of its lowest validation score among the evaluations
+    for k in ("ours", "xu"):
+        scores = {m["iteration"]: m[f"{k}/eval_pos_err"] + m[f"{k}/eval_vel_err"] for m in out["history"]}
+        sel = out["selected"][k]
+        assert sel["iteration"] == min(scores, key=scores.get)
+        assert sel["score"] == pytest.approx(min(scores.values()), rel=1e-5)
+        i = list(params).index(k)
+        best = jax.tree.map(lambda a: np.asarray(a[i]), out["state"].best["actor"])
+        assert all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(best), jax.tree.leaves(params[k]["actor"])))
+
+
+def test_keep_best_keeps_the_lower_score():
+    best = {"actor": {"w": np.zeros(2)}, "stats": np.zeros(1), "score": np.float32(1.0), "iteration": np.int32(5)}
+    worse = td3.keep_best(best, {"w": np.ones(2)}, np.ones(1), np.float32(2.0), np.int32(6))
+    assert float(worse["score"]) == 1.0 and int(worse["iteration"]) == 5 and not np.asarray(worse["actor"]["w"]).any()
+    better = td3.keep_best(best, {"w": np.ones(2)}, np.ones(1), np.float32(0.5), np.int32(7))
+    assert float(better["score"]) == 0.5 and int(better["iteration"]) == 7 and np.asarray(better["actor"]["w"]).all()
 
 
 def test_variants_must_share_the_observation_size():

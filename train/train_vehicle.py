@@ -152,6 +152,8 @@ def main(argv=None) -> int:
             "devices": len(devices),
             "host": platform.node(),
             "train_eval": {k: final[k] for k in ("eval_pos_err", "eval_vel_err") if k in final},
+            # config.select_best: the evaluation whose policy ships (its row is in "history")
+            "selected": (out["selected"].get(v) if envs else out["selected"]) if "selected" in out else None,
             "history": hist,
         }
         save_policy(path, params[v], meta)

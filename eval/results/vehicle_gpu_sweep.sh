@@ -1,5 +1,5 @@
 # One device call: a sweep of `ours` env settings trained side by side (one vmapped program, equal
-# iterations), then the eval tables of each (learned rows only: the classical rows do not depend on
+# iterations), then (unless EVAL_TIMEOUT=0) the eval tables of each (learned rows only: the classical rows do not depend on
 # the policy and are in vehicle_gpu.md). Outputs come back as $OUT/sweep.tar.
 #   SWEEP="ours@termination_penalty=-60,ours@termination_penalty=-200" SET="--set env.tau_future=20" \
 #     ITER=26000 MIN=5.2 bash eval/results/vehicle_gpu_sweep.sh      (carry .whl)
@@ -9,7 +9,8 @@ W=$OUT/w; mkdir -p $W; nvidia-smi -L; date -u +%T
 timeout $(python3 -c "print(int(${MIN:-5} * 60 + 90))") python3 train/train_vehicle.py --config full --variants "$SWEEP" ${SET:-} \
   --iterations ${ITER:-20000} --minutes ${MIN:-5} --ship-dir $W --log $W/train.jsonl > $W/train.log 2>&1; echo "train rc $?"
 grep -o 'done: iteration [0-9]* in [0-9.]* s' $W/train.log; date -u +%T
-i=0; for v in ${SWEEP//,/ }; do
+i=0; [ "${EVAL_TIMEOUT:-60}" = 0 ] && SWEEP=  # EVAL_TIMEOUT=0: weights only (evaluate them on CPU)
+for v in ${SWEEP//,/ }; do
   i=$((i+1)); D=$W/e$i; mkdir -p $D; cp "$W/$v.msgpack" $D/ours.msgpack; echo "== e$i = $v"
   timeout ${EVAL_TIMEOUT:-60} python3 eval/vehicle_eval.py --weights-dir $D --skip pure_pursuit,stanley,lqr,ilqr,mpc --n 256 \
     --throughput-n 4096 --out $D > $D/eval.log 2>&1; echo "eval rc $?"; grep '^| ours' $D/eval.log | head -8; rm $D/ours.msgpack

@@ -83,7 +83,12 @@ class TD3Config:
     lr_final: float = 0.1  # learning rates decay (cosine) to this fraction by the last iteration
     actor_hidden: tuple = (256, 256, 128, 128, 64, 64)
     critic_hidden: tuple = (1024, 512, 256, 128)
-    eval_refs: int = 128  # held-out references for the progress log
+    eval_refs: int = 128  # validation references (seeds disjoint from the held-out ones) for the progress log
+    eval_every: int = 5  # chunks between evaluations on them
+    # ship the actor of the evaluation with the lowest position + speed error on the validation
+    # references instead of the last one: late in training that error still swings by half between
+    # evaluations a few thousand updates apart (0.037-0.056 m in the session-7 sweep)
+    select_best: bool = False
     ckpt_buffer: bool = True  # include the replay buffer in checkpoints (exact resume)
     ckpt_every: int = 5  # chunks
 
@@ -104,7 +109,7 @@ CONFIGS = {
                      batch_size=256, buffer_size=200_000, actor_hidden=(128, 128, 64, 64),
                      critic_hidden=(256, 256, 128), eval_refs=64),
     # one GPU
-    "full": TD3Config(num_envs=1024, batch_size=2048, ckpt_buffer=False),
+    "full": TD3Config(num_envs=1024, batch_size=2048, ckpt_buffer=False, eval_every=1, select_best=True),
 }
 
 
@@ -123,6 +128,8 @@ class TrainState:
     key: jax.Array
     iteration: jax.Array
     variant: jax.Array  # index into the env variants trained side by side (0 when alone)
+    # the best evaluated policy so far (config.select_best): {"actor", "stats", "score", "iteration"}
+    best: dict
 
 
 def networks(config: TD3Config):
@@ -176,7 +183,7 @@ def state_specs(state_axis: int = 0, buffer: bool = True) -> TrainState:
     rows, rep = par.P(*lead, par.DATA), par.P()
     buf = replay.Replay({k: rows for k in ("obs", "action", "reward", "next_obs", "discount")}, rep, rep) \
         if buffer else None
-    return TrainState(rep, rep, rep, rep, rep, rep, rep, buf, rows, rep, rep, rep)
+    return TrainState(rep, rep, rep, rep, rep, rep, rep, buf, rows, rep, rep, rep, rep)
 
 
 def make_fns(config: TD3Config, envs: tuple | None = None, mesh=None):
@@ -229,9 +236,11 @@ def make_fns(config: TD3Config, envs: tuple | None = None, mesh=None):
         env_state = jax.vmap(lambda k: sample_episode(variant, k, pool))(jax.random.split(k_e, n))
         row = {"obs": jnp.zeros(obs_dim), "action": jnp.zeros(2), "reward": jnp.zeros(()),
                "next_obs": jnp.zeros(obs_dim), "discount": jnp.zeros(())}
+        stats = normalize.init(obs_dim)
+        best = {"actor": aparams, "stats": stats, "score": jnp.full((), jnp.inf), "iteration": jnp.zeros((), jnp.int32)}
         return TrainState(aparams, cparams, aparams, cparams, actor_tx.init(aparams), critic_tx.init(cparams),
-                          normalize.init(obs_dim), replay.init(config.buffer_size, row), env_state, k_s,
-                          jnp.zeros((), jnp.int32), variant)
+                          stats, replay.init(config.buffer_size, row), env_state, k_s,
+                          jnp.zeros((), jnp.int32), variant, best)
 
     def env_step(ts: TrainState, key, pool):
         k_noise, k_rand, k_reset = jax.random.split(key, 3)
@@ -350,7 +359,23 @@ def make_fns(config: TD3Config, envs: tuple | None = None, mesh=None):
 
 
 def shipped_params(ts: TrainState) -> dict:
+    """The current policy."""
     return {"actor": ts.actor, "stats": ts.stats}
+
+
+def keep_best(best: dict, actor: dict, stats, score, iteration) -> dict:
+    """`best` replaced by the current policy where its validation score is lower."""
+    better = score < best["score"]
+    new = {"actor": actor, "stats": stats, "score": score, "iteration": iteration}
+    return jax.tree.map(lambda a, b: jnp.where(better, a, b), new, best)
+
+
+def final_params(config: TD3Config, ts: TrainState) -> dict:
+    """What ships: the best evaluated policy under config.select_best (once one was evaluated),
+    else the current one. Unbatched state only (make_train splits variants first)."""
+    if config.select_best and bool(jnp.isfinite(ts.best["score"])):
+        return {"actor": ts.best["actor"], "stats": ts.best["stats"]}
+    return shipped_params(ts)
 
 
 def _ckpt_view(config: TD3Config, ts: TrainState) -> TrainState:
@@ -358,15 +383,19 @@ def _ckpt_view(config: TD3Config, ts: TrainState) -> TrainState:
 
 
 def make_train(config: TD3Config, ckpt_dir: str | Path | None = None, minutes: float | None = None,
-               log=print, eval_every: int = 5, envs: dict | None = None, devices=None):
+               log=print, eval_every: int | None = None, envs: dict | None = None, devices=None):
     """`train(key) -> (params, metrics)`; resumes from `ckpt_dir`'s newest checkpoint when there is one.
 
     With `envs` ({name: EnvConfig}), every variant trains side by side in one vmapped program (same
     key, iterations and updates) and `params` is {name: params}; metrics carry a leading variant axis
     in "state" and one history row per chunk with per-variant values under "<name>/<metric>".
 
-    `devices`: how many (or which) devices train data parallel; None = all visible."""
+    `devices`: how many (or which) devices train data parallel; None = all visible. `eval_every`
+    (chunks; default config.eval_every, 0 = never) sets how often the validation references are run;
+    with config.select_best the best of those evaluations ships, and metrics carry "selected"
+    ({"iteration", "score"}, per variant under its name)."""
     names = list(envs) if envs else None
+    eval_every = config.eval_every if eval_every is None else eval_every
     mesh = par.make_mesh(devices)
     init, chunk, evaluate = make_fns(config, tuple(envs.values()) if envs else None, mesh)
     pool = make_pool(config)
@@ -381,11 +410,13 @@ def make_train(config: TD3Config, ckpt_dir: str | Path | None = None, minutes: f
         chunk_j = jax.jit(jax.vmap(chunk, in_axes=(0, None)), donate_argnums=0)
         eval_j = jax.jit(jax.vmap(evaluate, in_axes=(0, None, 0)))
         evaluate_all = lambda ts: eval_j(shipped_params(ts), eval_refs, ts.variant)
+        keep_j = jax.jit(jax.vmap(keep_best))
     else:
         init_all = jax.jit(init, out_shardings=shardings)
         chunk_j = jax.jit(chunk, donate_argnums=0)
         eval_j = jax.jit(evaluate)
         evaluate_all = lambda ts: eval_j(shipped_params(ts), eval_refs)
+        keep_j = jax.jit(keep_best)
 
     def row(m: dict) -> dict:
         if not names:
@@ -413,7 +444,11 @@ def make_train(config: TD3Config, ckpt_dir: str | Path | None = None, minutes: f
             it = (c + 1) * config.chunk
             m.update(iteration=it, env_steps=it * config.num_envs, wall_s=round(time.time() - t0, 2))
             if eval_every and ((c + 1) % eval_every == 0 or c + 1 == n_chunks):
-                m.update(row(evaluate_all(ts)))
+                ev = evaluate_all(ts)
+                m.update(row(ev))
+                if config.select_best:  # only the policy's few arrays pass through: no copy of the buffer
+                    score = ev["eval_pos_err"] + ev["eval_vel_err"]
+                    ts = dataclasses.replace(ts, best=keep_j(ts.best, ts.actor, ts.stats, score, ts.iteration))
             history.append(m)
             log(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in m.items()))
             out_of_time = minutes is not None and time.time() - t0 > 60 * minutes
@@ -425,10 +460,19 @@ def make_train(config: TD3Config, ckpt_dir: str | Path | None = None, minutes: f
                 log(f"stopping after {minutes} min at iteration {it}")
                 break
         iteration = int(jnp.max(ts.iteration))
-        params = shipped_params(ts)
-        if names:
-            params = {name: jax.tree.map(lambda a: a[i], params) for i, name in enumerate(names)}
-        return params, {"history": history, "iteration": iteration, "state": ts}
+        pick = lambda i: jax.tree.map(lambda a: a[i], {"actor": ts.actor, "stats": ts.stats, "best": ts.best})
+        parts = {name: pick(i) for i, name in enumerate(names)} if names else \
+            {None: {"actor": ts.actor, "stats": ts.stats, "best": ts.best}}
+        params, selected = {}, {}
+        for name, p in parts.items():
+            view = dataclasses.replace(ts, actor=p["actor"], stats=p["stats"], best=p["best"])
+            params[name] = final_params(config, view)
+            if config.select_best:
+                selected[name] = {"iteration": int(p["best"]["iteration"]), "score": float(p["best"]["score"])}
+        out = {"history": history, "iteration": iteration, "state": ts}
+        if config.select_best:
+            out["selected"] = selected if names else selected[None]
+        return (params if names else params[None]), out
 
     return train
 
