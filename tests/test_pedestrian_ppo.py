@@ -166,3 +166,29 @@ def test_disc_replay_ring_fills_one_slot_per_iteration():
     assert int(learner.iteration) == 2 and float(jnp.isfinite(m["disc_loss"]))
     with pytest.raises(Exception, match="disc_replay"):
         ppo.make_train(dataclasses.replace(ppo.TINY, disc_replay=-1))
+
+
+def test_expert_sampling_clip_gives_every_clip_the_same_share():
+    from types import SimpleNamespace
+
+    from chatdyn.errors import ChatDynError
+    from chatdyn.pedestrian import ppo
+
+    lib = SimpleNamespace(clip_id=np.array([0] * 8 + [1] * 2 + [2] * 4))  # a long clip, a short one, a middle one
+    starts = np.array([0, 1, 2, 3, 4, 5, 6, 8, 10, 11, 12])  # window starts: 7 in clip 0, 1 in 1, 3 in 2
+    frame = ppo.expert_window_weights(lib, starts, "frame")
+    assert np.allclose(frame, 1 / 11)
+    clip = ppo.expert_window_weights(lib, starts, "clip")
+    share = np.bincount(lib.clip_id[starts], weights=clip)
+    assert np.allclose(share, 1 / 3) and np.isclose(clip.sum(), 1.0)
+    assert np.allclose(clip[:7], clip[0])  # uniform within a clip
+    with pytest.raises(ChatDynError, match="expert_sampling"):
+        ppo.expert_window_weights(lib, starts, "speed")
+    # on the shared library: the long slow walks stop dominating the expert side
+    from chatdyn.pedestrian.motion.library import load_default_library
+
+    real = load_default_library()
+    s = real.window_starts(2)
+    fast = np.array([("run" in n or "jog" in n) for n in real.names])[real.clip_id[s]]
+    assert ppo.expert_window_weights(real, s, "frame")[fast].sum() < 0.05
+    assert ppo.expert_window_weights(real, s, "clip")[fast].sum() > 0.3

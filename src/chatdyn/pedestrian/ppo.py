@@ -95,6 +95,12 @@ class TrainConfig:
     # of every discriminator minibatch's policy side is drawn from them (0 = current samples only)
     disc_replay: int = 0
     disc_replay_frac: float = 0.5
+    # how the discriminator's expert windows are drawn: "frame" = every window of the library alike
+    # (the shared library is 65 % long walks at 0.8-0.9 m/s, 2.7 % jog/run frames, so the style
+    # reward pulls fast paths down to a walk: E_f 1.2 m on held-out paths of 2-2.5 m/s mean speed at
+    # iteration 2548); "clip" = every clip alike, windows uniform within it (the AMP motion library's
+    # default of equal motion weights)
+    expert_sampling: str = "frame"
     checkpoint_every: int = 50
     seed: int = 0
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -107,6 +113,22 @@ FULL = TrainConfig()
 PAPER = TrainConfig(policy_hidden=(2048, 1024), value_hidden=(1024, 512), disc_hidden=(1024, 512))
 CONFIGS = {"tiny": TINY, "full": FULL, "paper": PAPER}
 LOSS_KEYS = ("policy_loss", "value_loss", "disc_loss")
+
+
+EXPERT_SAMPLING = ("frame", "clip")
+
+
+def expert_window_weights(library, starts: np.ndarray, mode: str) -> np.ndarray:
+    """Probabilities of the AMP window `starts` (frame indices into the library) under `mode`
+    (TrainConfig.expert_sampling)."""
+    if mode not in EXPERT_SAMPLING:
+        raise ChatDynError(f"expert_sampling must be one of {EXPERT_SAMPLING}, not {mode!r}")
+    if mode == "frame":
+        return np.full(len(starts), 1.0 / len(starts))
+    clip = np.asarray(library.clip_id)[starts]
+    per_clip = np.bincount(clip, minlength=int(clip.max()) + 1)
+    w = 1.0 / per_clip[clip]
+    return w / w.sum()
 
 
 class TrainingError(ChatDynError):
@@ -352,7 +374,9 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
     feat_mean = jnp.asarray(expert.mean(0))
     feat_std = jnp.asarray(expert.std(0) + 1e-3)
     expert_norm = jnp.asarray((expert - expert.mean(0)) / (expert.std(0) + 1e-3))
-    starts = jnp.asarray(_library_of(env).window_starts(W))
+    starts_np = _library_of(env).window_starts(W)
+    starts = jnp.asarray(starts_np)
+    start_p = jnp.asarray(expert_window_weights(_library_of(env), starts_np, cfg.expert_sampling))
     F = expert.shape[1]
 
     policy_net, value_net, disc_net, tx_p, tx_v, tx_d = _nets(cfg, env.action_size)
@@ -496,7 +520,7 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
                 l = dataclasses.replace(l, policy=optax.apply_updates(l.policy, up), opt_policy=op,
                                         value=optax.apply_updates(l.value, uv), opt_value=ov)
                 if cfg.use_amp and not frozen:
-                    e_idx = jax.random.choice(kk, starts, (mb,))
+                    e_idx = jax.random.choice(kk, starts, (mb,), p=start_p)
                     e_win = amp.windows(expert_norm, e_idx, W)
                     pol, pol_w = batch["amp"], batch["valid"]
                     if replay is not None:  # part of the policy side from earlier rollouts (this device's rows)
