@@ -109,7 +109,9 @@ CONFIGS = {
                      batch_size=256, buffer_size=200_000, actor_hidden=(128, 128, 64, 64),
                      critic_hidden=(256, 256, 128), eval_refs=64),
     # one GPU
-    "full": TD3Config(num_envs=1024, batch_size=2048, ckpt_buffer=False, eval_every=1, select_best=True),
+    # select_best on 256 validation plans: across the second half of a CPU run their score and the held-out
+    # one correlate at 0.995 and pick the held-out best (at 64 plans the choice was no better than the last)
+    "full": TD3Config(num_envs=1024, batch_size=2048, ckpt_buffer=False, eval_every=1, select_best=True, eval_refs=256),
 }
 
 
