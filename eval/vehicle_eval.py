@@ -159,6 +159,10 @@ def main(argv=None) -> int:
     if abl_pols:
         res["ablation_policies"] = {k: {kk: m.get(kk) for kk in ("command", "variant", "trained_with", "iterations",
                                                                  "wall_s", "device")} for k, (_, m) in abl_pols.items()}
+        if "ours" in abl_pols and "ours" in pols:  # is the ablation's ours the tracker of the main table?
+            same = jax.tree.map(lambda x, y: bool(np.array_equal(np.asarray(x), np.asarray(y))),
+                                abl_pols["ours"][0], pols["ours"][0])
+            res["ablation_ours_is_main"] = all(jax.tree.leaves(same))
     sets = {v: reference_set(90_000 + v, args.n, HORIZON, v0=float(v), min_len=HORIZON) for v in SPEEDS}
 
     # 1. error by initial speed
@@ -307,7 +311,9 @@ def render(res, table) -> str:
     if "ablation_policies" in res:
         p = next(iter(res["ablation_policies"].values()))
         L += [f"Equal budget: all rows trained side by side in one vmapped run (`{p['command']}`), "
-              f"{p['iterations']} iterations each on {p['device']}; this `ours` is that run's, not the shipped policy.", ""]
+              f"{p['iterations']} iterations each on {p['device']}; this `ours` is "
+              + ("the tracker of the tables above." if res.get("ablation_ours_is_main") else
+                 "that run's, not the tracker of the tables above."), ""]
     L += ["| variant | 0 | 5 | 10 | 20 | mean |", "|---|---|---|---|---|---|"]
     for name, d in res["ablation"].items():
         L.append(f"| {name} | " + " | ".join(f"{d[k]['pos']:.3f}/{d[k]['vel']:.3f}" for k in ("0", "5", "10", "20", "mean")) + " |")
