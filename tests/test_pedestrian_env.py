@@ -80,6 +80,26 @@ def test_heading_frame_features():
     assert Fe.rot6d(jnp.eye(3)).tolist() == [1, 0, 0, 0, 1, 0]
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(not HAVE_DATA, reason="shared motion data not present")
+def test_init_sampling_clip_starts_every_clip_alike():
+    from chatdyn.pedestrian.motion.library import load_default_library
+
+    lib = load_default_library(clips=("motions/isaaclab_amp/humanoid_walk.npz", "motions/isaaclab_amp/humanoid_run.npz"))
+    run = np.array(["run" in n for n in lib.names])[lib.clip_id]
+    keys = jax.random.split(jax.random.PRNGKey(5), 1500)
+    shares = {}
+    for mode in ("frame", "clip"):
+        env = PedestrianEnv(lib, EnvConfig(fallen_init_prob=0.0, perturb_init_prob=0.0, init_sampling=mode))
+        q = np.asarray(jax.jit(jax.vmap(lambda k: env._init_pose(k)[0]))(keys))
+        frame = np.abs(q[:, None, 7:] - lib.qpos[None, :, 7:]).max(-1).argmin(-1)  # joints identify the frame
+        shares[mode] = run[frame].mean()
+    assert abs(shares["frame"] - run.mean()) < 0.05  # the run clip's share of the frames (about a third)
+    assert abs(shares["clip"] - 0.5) < 0.05  # half the clips are runs
+    with pytest.raises(ValueError, match="init_sampling"):
+        PedestrianEnv(lib, EnvConfig(init_sampling="speed"))
+
+
 @pytest.fixture(scope="session")
 def compiled_env():
     from chatdyn.pedestrian.motion.library import load_default_library

@@ -184,6 +184,13 @@ def test_expert_sampling_clip_gives_every_clip_the_same_share():
     assert np.allclose(clip[:7], clip[0])  # uniform within a clip
     with pytest.raises(ChatDynError, match="expert_sampling"):
         ppo.expert_window_weights(lib, starts, "speed")
+    # the env's reference-state initialisation draws frames the same way
+    from chatdyn.pedestrian.motion.library import sampling_weights
+
+    per_frame = sampling_weights(lib.clip_id, "clip")
+    assert np.allclose(np.bincount(lib.clip_id, weights=per_frame), 1 / 3)
+    with pytest.raises(ValueError, match="sampling"):
+        sampling_weights(lib.clip_id, "speed")
     # on the shared library: the long slow walks stop dominating the expert side
     from chatdyn.pedestrian.motion.library import load_default_library
 

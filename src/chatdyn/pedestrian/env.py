@@ -67,6 +67,10 @@ class EnvConfig:
     # the top of the speed range) sees targets within the lead it was trained on (episodes end at
     # max_deviation) instead of ones ever further away, which it answers by falling.
     max_lead: float = 0.0
+    # reference-state initialisation: "frame" = every library frame alike (mostly slow walks), "clip"
+    # = every clip alike (runs as likely as walks; pairs with the trainer's expert_sampling="clip").
+    # The executor always starts from "frame" draws of its own start clips.
+    init_sampling: str = "frame"
 
 
 @jax.tree_util.register_dataclass
@@ -168,6 +172,12 @@ class PedestrianEnv:
         self._ref_qpos = jnp.asarray(library.qpos)
         self._ref_qvel = jnp.asarray(library.qvel)
         self._ref_frames = library.num_frames
+        from chatdyn.pedestrian.motion.library import sampling_weights
+
+        try:
+            self._init_p = jnp.asarray(sampling_weights(library.clip_id, config.init_sampling), jnp.float32)
+        except ValueError as e:
+            raise ValueError(f"init_sampling: {e}") from None
         self.library = library
         self._data0 = mjx.make_data(self.model)
         self.obs_size = Fe.PROPRIO_SIZE + 2 * config.traj_points + config.task_slots + config.task_kinds
@@ -219,7 +229,10 @@ class PedestrianEnv:
     def _init_pose(self, key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """qpos, qvel, is_fallen_start: a reference frame, perturbed, or dropped in a fallen pose."""
         k_frame, k_mode, k_rot, k_vel, k_joint = jax.random.split(key, 5)
-        i = jax.random.randint(k_frame, (), 0, self._ref_frames)
+        if self.cfg.init_sampling == "frame":  # (the executor's native starts repeat this draw)
+            i = jax.random.randint(k_frame, (), 0, self._ref_frames)
+        else:
+            i = jax.random.choice(k_frame, self._ref_frames, p=self._init_p)
         qpos, qvel = self._ref_qpos[i], self._ref_qvel[i]
         # move the root to the origin keeping its height
         qpos = qpos.at[:2].set(0.0)

@@ -166,10 +166,12 @@ def _find_policy(params, weights) -> Policy:
 
 
 def rollout_env_config(env_config: EnvConfig, n_frames: int, max_lead: float | None = None) -> EnvConfig:
-    """The training env without training-time start noise and terminations, for n_frames frames; the
+    """The training env without training-time start noise and terminations (and with frame-uniform
+    starts from the executor's start clips, whatever training drew), for n_frames frames; the
     observed path waits for a humanoid that falls more than `max_lead` behind (default MAX_LEAD; 0: off)."""
     return dataclasses.replace(env_config, episode_steps=n_frames, fallen_init_prob=0.0, perturb_init_prob=0.0,
-                               max_deviation=1e9, max_lead=MAX_LEAD if max_lead is None else max_lead)
+                               max_deviation=1e9, max_lead=MAX_LEAD if max_lead is None else max_lead,
+                               init_sampling="frame")
 
 
 @lru_cache(maxsize=8)

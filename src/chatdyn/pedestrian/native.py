@@ -133,8 +133,9 @@ def start_states(env: NativeEnv, paths: np.ndarray, keys: jax.Array) -> tuple[np
     """qpos (N, nq), qvel (N, nv) of env.reset(key, path) in executor mode (no fallen or perturbed starts)."""
     from chatdyn.pedestrian.motion.library import lowest_geom_z
 
-    if env.cfg.fallen_init_prob > 0 or env.cfg.perturb_init_prob > 0:
-        raise ChatDynError("native pedestrian rollout: only executor starts (fallen/perturb_init_prob = 0)")
+    if env.cfg.fallen_init_prob > 0 or env.cfg.perturb_init_prob > 0 or env.cfg.init_sampling != "frame":
+        raise ChatDynError("native pedestrian rollout: only executor starts (fallen/perturb_init_prob = 0, "
+                           "init_sampling 'frame')")
     idx = np.asarray(_frame_index_fn(env.ref_qpos.shape[0])(keys))
     qpos = env.ref_qpos[idx].astype(np.float64)
     qvel = env.ref_qvel[idx].astype(np.float64)

@@ -115,20 +115,15 @@ CONFIGS = {"tiny": TINY, "full": FULL, "paper": PAPER}
 LOSS_KEYS = ("policy_loss", "value_loss", "disc_loss")
 
 
-EXPERT_SAMPLING = ("frame", "clip")
-
-
 def expert_window_weights(library, starts: np.ndarray, mode: str) -> np.ndarray:
     """Probabilities of the AMP window `starts` (frame indices into the library) under `mode`
     (TrainConfig.expert_sampling)."""
-    if mode not in EXPERT_SAMPLING:
-        raise ChatDynError(f"expert_sampling must be one of {EXPERT_SAMPLING}, not {mode!r}")
-    if mode == "frame":
-        return np.full(len(starts), 1.0 / len(starts))
-    clip = np.asarray(library.clip_id)[starts]
-    per_clip = np.bincount(clip, minlength=int(clip.max()) + 1)
-    w = 1.0 / per_clip[clip]
-    return w / w.sum()
+    from chatdyn.pedestrian.motion.library import sampling_weights
+
+    try:
+        return sampling_weights(np.asarray(library.clip_id)[starts], mode)
+    except ValueError as e:
+        raise ChatDynError(f"expert_sampling: {e}") from None
 
 
 class TrainingError(ChatDynError):

@@ -51,6 +51,22 @@ class MotionLibrary:
         return np.asarray(ok, np.int32)
 
 
+SAMPLING = ("frame", "clip")
+
+
+def sampling_weights(clip_of: np.ndarray, mode: str) -> np.ndarray:
+    """Probabilities of items (frames or window starts) that belong to clips `clip_of`: "frame" =
+    every item alike, "clip" = every clip alike and items uniform within it (AMP's equal motion weights)."""
+    if mode not in SAMPLING:
+        raise ValueError(f"sampling must be one of {SAMPLING}, not {mode!r}")
+    clip_of = np.asarray(clip_of)
+    if mode == "frame":
+        return np.full(len(clip_of), 1.0 / len(clip_of))
+    per_clip = np.bincount(clip_of)
+    w = 1.0 / per_clip[clip_of]
+    return w / w.sum()
+
+
 def lowest_geom_z(qpos: np.ndarray) -> np.ndarray:
     """Per frame, the lowest point of any body geom of our model (T,), by mj_kinematics."""
     import mujoco
