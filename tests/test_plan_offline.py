@@ -24,6 +24,7 @@ PARAPHRASES = {
     "u_turn": ["A car makes a U-turn.", "A taxi turns around.", "A bus does a u turn.", "A car doubles back."],
     "lane_change_left": ["A car changes to the left lane.", "A car merges left.", "A truck moves into the left lane.",
                          "A car switches lanes to the left."],
+    "lane_change": ["A car changes lanes.", "A truck switches lanes.", "A car makes a lane change."],
     "pull_over": ["A car pulls over.", "A taxi pulls up at the kerb.", "A van parks at the side of the road.",
                   "A car stops by the roadside."],
     "stop": ["A car stops.", "A truck comes to a halt.", "A bus brakes to a stop."],
@@ -119,6 +120,21 @@ def test_crossing_in_front_of_a_car_starts_on_the_kerb_ahead_of_it():
     ahead = float(np.dot([boy.x[0] - car.x[0], boy.y[0] - car.y[0]], fwd))
     assert 10.0 < ahead < 40.0  # in front of the car, with room to brake
     assert np.min(np.hypot(boy.x - car.x, boy.y - car.y)) > 2.0  # and it does not run him over
+
+
+def test_lane_change_without_a_side_takes_the_lane_the_road_has():
+    from chatdyn.map import load_map
+    from chatdyn.plan.planner import plan_scene
+
+    g = load_map("procedural:straight?lanes=2")
+    plan = plan_scene("A truck follows a car that changes lanes.", g, seed=0)
+    car = {a.id: a for a in plan.actors}["car_0"]
+    assert car.movement == "lane_change"  # the relative clause is the car's movement
+    lanes = [k["lane"] for k in car.keypoints if "lane" in k]
+    start, later = g.lanes[lanes[0]], [g.lanes[x] for x in lanes[1:]]
+    assert any(x.id != start.id for x in later)  # it ends in another lane
+    with pytest.raises(PlanError, match="same-direction lane beside it"):  # one lane each way: say so
+        plan_scene("A car changes lanes.", load_map("procedural:intersection"), seed=0)
 
 
 def test_walking_beside_someone_stays_beside_them():

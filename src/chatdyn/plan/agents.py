@@ -24,7 +24,9 @@ import orjson
 from ..errors import PlanError
 
 VEHICLE_MOVEMENTS = ("static", "straight", "turn_left", "turn_right", "u_turn", "lane_change_left",
-                     "lane_change_right", "overtake", "pull_over", "follow", "yield", "stop")
+                     "lane_change_right", "lane_change", "overtake", "pull_over", "follow", "yield", "stop")
+# "either": whichever same-direction lane the road has beside the vehicle (left first)
+LANE_SIDES = ("left", "right", "either")
 PEDESTRIAN_MOVEMENTS = ("static", "walk_sidewalk", "cross_road", "follow")
 VEHICLE_CATEGORIES = ("car", "taxi", "truck", "bus", "van", "motorcycle", "bicycle")
 PEDESTRIAN_CATEGORIES = ("adult", "child")
@@ -196,8 +198,9 @@ def make_actor_validator(agent: dict, planned: dict[str, dict]) -> Callable[[dic
             miss = [f for f in need if f not in kp]
             if miss:
                 raise ValueError(f"keypoints[{i}] (type {t}) needs {', '.join(miss)}")
-            if t == 1 and kp["relation"] == "same_direction_adjacent" and "side" not in kp:
-                raise ValueError(f"keypoints[{i}]: same_direction_adjacent needs side (left or right)")
+            if t == 1 and kp["relation"] == "same_direction_adjacent" and kp.get("side") not in LANE_SIDES:
+                raise ValueError(f"keypoints[{i}]: same_direction_adjacent needs side (left, right or either), "
+                                 f"got {kp.get('side')!r}")
             if t == 2:
                 if dep_id is None:
                     raise ValueError(f"keypoints[{i}] is agent-based (type 2), so depend must name that agent")

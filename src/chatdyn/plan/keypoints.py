@@ -452,10 +452,15 @@ def _type1(graph, cur: Cursor, kp: dict, kind: str, fp: Footprint, actor, what):
         return _uturn(graph, cur, dist, kind, actor, what)
     if rel == "same_direction_adjacent":
         side = kp.get("side", "left")
-        sl = side_lane(graph, cur.lane, cur.sign, side, kinds=DRIVING if kind == "vehicle" else ("sidewalk",),
-                       same_only=True)
+        kinds = DRIVING if kind == "vehicle" else ("sidewalk",)
+        sl = None
+        for s in (("left", "right") if side == "either" else (side,)):
+            sl = side_lane(graph, cur.lane, cur.sign, s, kinds=kinds, same_only=True)
+            if sl is not None:
+                break
         if sl is None:
-            raise _fail(actor, what, f"no same-direction lane to the {side} of lane {cur.lane} on {graph.source}")
+            where = "beside" if side == "either" else f"to the {side} of"
+            raise _fail(actor, what, f"no same-direction lane {where} lane {cur.lane} on {graph.source}")
         nc = _transition(graph, cur, sl[0], sl[1], max(dist, 12.0))
         return [(nc.xy, nc.heading)], nc
     if rel in ("adjacent_straight", "adjacent_left_turn", "adjacent_right_turn"):
@@ -672,9 +677,11 @@ def lane_supports(graph: LaneGraph, cur: Cursor, keypoints: list[dict], kind: st
             if key not in cache:
                 cache[key] = side_lane(graph, cur.lane, 1, kp["position"]) is not None
         elif t == 1 and kp.get("relation") == "same_direction_adjacent":
-            key = ("same", cur.lane, kp.get("side", "left"))
+            side = kp.get("side", "left")
+            key = ("same", cur.lane, side)
             if key not in cache:
-                cache[key] = side_lane(graph, cur.lane, 1, kp.get("side", "left"), same_only=True) is not None
+                cache[key] = any(side_lane(graph, cur.lane, 1, s, same_only=True) is not None
+                                 for s in (("left", "right") if side == "either" else (side,)))
         elif t == 1 and kp.get("relation") == "opposite_direction_adjacent":
             key = ("opp", cur.lane)
             if key not in cache:

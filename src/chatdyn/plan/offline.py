@@ -210,6 +210,8 @@ PATTERNS: list[Pattern] = [
                               "right lane change", "merge|shift|swerve|veer|drift|move|slide|cut|change|switch|nudge right",
                               "change|switch lane|lanes right", "into|onto|to right lane", "over to right",
                               "move|get over ~ right"], "vehicle"),
+    # no side named (after the sided patterns, which take their words first): whichever lane the road has
+    *_p("lane_change", ["change|switch|swap lane|lanes", "lane change"], "vehicle"),
     *_p("pick_up", ["pick|picks @ up", "pick up @", "collect @", "give @ ride|lift", "stop|pull ~ for @ to get in",
                     "let @ get|climb in", "pick up", "drop @ off", "drop off @", "drop off"], "vehicle"),
     *_p("static", ["is|are|be|stand|sit|remain|stay|wait|was park", "is|are|be parked", "is|are|was|be stop|halt"],
@@ -289,7 +291,7 @@ assert FROM_SIDE_PATTERNS, "the crossing placement 'from ~ left|right' is missin
 
 SUPPORTED_SUMMARY = (
     "vehicles (car, taxi, truck, bus, van, motorcycle, bicycle) that are parked, go straight, turn left/right, "
-    "make a U-turn, change lanes left/right, overtake, pull over (or pick up / drop off someone), follow, "
+    "make a U-turn, change lanes (left/right), overtake, pull over (or pick up / drop off someone), follow, "
     "yield to / slow down, speed up or stop; pedestrians (person, man, woman, child, ...) that stand, walk along "
     "the sidewalk, cross the road, follow/chase someone, push, pat, or walk with an arm around someone's "
     "shoulder, optionally while doing something (waving, talking on the phone, looking around, ...)"
@@ -1346,13 +1348,14 @@ def clean_steps(steps: list) -> list:
 BASE_SPEED = {"car": 8.0, "taxi": 8.0, "truck": 6.0, "bus": 6.0, "van": 7.0, "motorcycle": 9.0, "bicycle": 4.0,
               "adult": 1.3, "child": 1.1}
 MOVEMENT_RANK = {"overtake": 9, "follow": 9, "yield": 9, "u_turn": 8, "turn_left": 7, "turn_right": 7,
-                 "lane_change_left": 6, "lane_change_right": 6, "pull_over": 5, "stop": 4, "cross_road": 7,
+                 "lane_change_left": 6, "lane_change_right": 6, "lane_change": 6, "pull_over": 5, "stop": 4, "cross_road": 7,
                  "walk_sidewalk": 3, "push": 8, "pat": 8, "arm_around_shoulder": 8, "slow_down": 2, "straight": 1,
                  "static": 0}
 PHRASES = {
     "straight": "Drive straight on.", "turn_left": "Turn left at the next junction.",
     "turn_right": "Turn right at the next junction.", "u_turn": "Make a U-turn.",
     "lane_change_left": "Change to the left lane.", "lane_change_right": "Change to the right lane.",
+    "lane_change": "Change lanes.",
     "pull_over": "Pull over to the kerb.", "stop": "Come to a stop in your lane.",
     "slow_down": "Slow down.", "static_vehicle": "Stay parked.", "static_pedestrian": "Stand still.",
     "walk_sidewalk": "Walk along the sidewalk.", "cross_road": "Cross the road.",
@@ -1651,8 +1654,9 @@ def actor_answer(record: dict, guide: str, planned: dict[str, dict]) -> dict:
             elif intent == "u_turn":
                 kps += [_k0("front", "centerline", "straight", 4), {"type": 1, "relation": "opposite_direction_adjacent",
                                                                     "distance": 30}]
-            elif intent in ("lane_change_left", "lane_change_right"):
-                kps.append({"type": 1, "relation": "same_direction_adjacent", "side": intent.split("_")[2],
+            elif intent in ("lane_change_left", "lane_change_right", "lane_change"):
+                side = intent.split("_")[2] if intent != "lane_change" else "either"
+                kps.append({"type": 1, "relation": "same_direction_adjacent", "side": side,
                             "distance": 25 if last else 15})
                 if last:
                     kps.append(_k0("front", "centerline", "straight", 30))

@@ -252,7 +252,9 @@ def _missing_feature(scene: Scene, agent: dict, kps: list) -> str:
         if k.get("type") == 0 and k.get("position") in ("left", "right"):
             return f"no lane on {scene.graph.source} has a lane to its {k['position']}"
         if k.get("type") == 1 and k.get("relation") == "same_direction_adjacent":
-            return f"no lane on {scene.graph.source} has a same-direction lane to its {k.get('side', 'left')}"
+            side = k.get("side", "left")
+            return f"no lane on {scene.graph.source} has a same-direction lane " + \
+                ("beside it" if side == "either" else f"to its {side}")
         if k.get("type") == 1 and k.get("relation") == "opposite_direction_adjacent":
             return f"no lane on {scene.graph.source} has an opposite-direction lane beside it"
     kinds = "sidewalks or crosswalks" if agent["type"] == "pedestrian" else "driving lanes"
@@ -305,7 +307,7 @@ def _candidates(scene: Scene, agent: dict, answer: dict, fp, dep_plan) -> list[t
                 s += 0.3 * abs((dj if np.isfinite(dj) else 80.0) - pref)
             elif mv == "straight":
                 s += 0.1 * abs((dj if np.isfinite(dj) else 80.0) - 30.0)  # through a junction, not away from it
-            elif mv in ("lane_change_left", "lane_change_right", "overtake", "pull_over", "u_turn"):
+            elif mv in ("lane_change_left", "lane_change_right", "lane_change", "overtake", "pull_over", "u_turn"):
                 room = g.lanes[c.lane].length - c.s
                 s += 0.15 * max(0.0, 40.0 - room)
                 if mv == "u_turn":
@@ -672,7 +674,8 @@ def _resolve_collisions(scene: Scene, plans: list[ActorPlan], schedule: list[lis
     pr = {}
     for p in plans:
         pr[p.id] = stage_of.get(p.id, 0) + (0.5 if p.depend and p.depend[0] else 0.0) + \
-            (0.2 if p.movement in ("turn_left", "turn_right", "u_turn", "lane_change_left", "lane_change_right") else 0.0)
+            (0.2 if p.movement in ("turn_left", "turn_right", "u_turn", "lane_change_left", "lane_change_right",
+                                   "lane_change") else 0.0)
         if p.kind == "pedestrian":
             pr[p.id] -= 1.0  # vehicles give way to pedestrians
     bodies = [_body(p) for p in plans]
