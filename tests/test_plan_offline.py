@@ -137,6 +137,31 @@ def test_lane_change_without_a_side_takes_the_lane_the_road_has():
         plan_scene("A car changes lanes.", load_map("procedural:intersection"), seed=0)
 
 
+def test_a_queue_and_a_convoy_line_up_one_behind_another():
+    from chatdyn.map import load_map
+    from chatdyn.plan.planner import plan_scene
+
+    g = load_map("procedural:intersection")
+    plan = plan_scene("Three cars wait in a queue at the intersection.", g, seed=0)
+    by = {a.id: a for a in plan.actors}
+    assert [by[k].movement for k in ("car_0", "car_1", "car_2")] == ["stop"] * 3  # in the lane, not parked
+    lanes = {by[k].keypoints[0]["lane"] for k in by}
+    assert len(lanes) == 1  # one lane
+    ends = [np.array([by[k].trajectory.x[-1], by[k].trajectory.y[-1]]) for k in ("car_0", "car_1", "car_2")]
+    h = by["car_0"].trajectory.heading[-1]
+    along = [float(np.dot(e - ends[0], [np.cos(h), np.sin(h)])) for e in ends]
+    assert along[0] == 0 and along[2] < along[1] < -5.0  # each stops behind the one before it
+    convoy = {a.id: a for a in plan_scene("Two cars follow a bus.", g, seed=0).actors}
+    _, ans = _movements("Two cars follow a bus.")
+    starts = {a["id"]: a["start"] for a in ans["agents"]}
+    assert starts["car_0"]["of"] == "bus_0" and starts["car_1"]["of"] == "car_0"
+    gap = np.hypot(convoy["car_0"].trajectory.x - convoy["car_1"].trajectory.x,
+                   convoy["car_0"].trajectory.y - convoy["car_1"].trajectory.y)
+    assert gap.min() > 4.0  # not on one spot
+    with pytest.raises(PlanError, match="queue needs two"):
+        oracle_answer("A car waits in line.")
+
+
 def test_walking_beside_someone_stays_beside_them():
     from chatdyn.map import load_map
     from chatdyn.plan.planner import plan_scene

@@ -275,6 +275,9 @@ PLACEMENT_PATTERNS: list[Pattern] = [
                      "toward|towards @", "come|drive|head toward|towards", "from other side", "facing @"]),
     *_p("crossing", ["from ~ left|right", "from ~ sidestreet|side", "cross traffic", "perpendicular", "cross @ path",
                      "across @ path", "cross path"]),
+    # a group one behind another in one lane: each after the first starts behind the one before it
+    *_p("queue", ["in ~ queue|line", "queue|queues", "line up", "one behind ~ other", "bumper to bumper",
+                  "nose to tail"]),
     *_p("behind", ["behind @", "in back of @", "after @"]),
     *_p("ahead", ["in front of @", "ahead of @"]),
     *_p("beside", ["next to @", "beside @", "alongside @", "with @", "in lane next to @", "side by side ~ @"]),
@@ -1081,6 +1084,8 @@ class Understanding:
                     tid = tids[0] if tids else None
                 if intent in ("lane_left", "lane_right"):
                     ag.lane = intent.split("_")[1]
+                elif intent == "queue":
+                    continue  # below, after the group's other placements
                 elif ag.start_relation == "none" or tid is not None:
                     if tid is None:
                         others = [x.id for x in self.scene.agents if x.id != owner and x.id not in owners]
@@ -1088,7 +1093,16 @@ class Understanding:
                             tid = others[0]
                     if tid is not None or intent in ("oncoming", "crossing"):
                         ag.start_relation, ag.start_of = intent, tid
+            queue = any(intent == "queue" for intent, _ in placement)
+            if queue:  # one behind another: "behind the bus" places the first, the rest follow in line
+                if len(owners) < 2:
+                    raise PlanError(f"clause '{clause_text}': a queue needs two or more participants")
+                k = owners.index(owner)
+                if k > 0:
+                    ag.start_relation, ag.start_of = "behind", owners[k - 1]
             for _, intent, target in sorted(movements, key=lambda r: r[0]):
+                if queue and intent == "static" and ag.type == "vehicle":
+                    intent = "stop"  # "wait in a queue": stopped in the lane, not parked at the kerb
                 tid = None
                 if target is not None:
                     tids = [t for t in self.resolve(target, "object") if t != owner]
@@ -1368,6 +1382,7 @@ def draft_to_oracle(scene: SceneDraft, instruction: str) -> dict:
     deps: dict[str, set[str]] = {}
     _untangle(scene)
     _imply_from_placements(scene)
+    behind_last: dict[str, str] = {}  # who was last placed behind an agent
     for ag in scene.agents:
         steps = clean_steps(ag.steps)
         if not steps and not ag.implied and ag.behaviors and ag.type == "pedestrian":
@@ -1427,6 +1442,15 @@ def draft_to_oracle(scene: SceneDraft, instruction: str) -> dict:
             of = others[0] if others else None
             if of is None:
                 rel = "none"
+        if rel == "behind" and of is not None:  # "two cars follow a bus": in line, not on one spot
+            chained = behind_last.get(of)
+            behind_last[of] = ag.id
+            if chained is not None and chained != ag.id:
+                if any(st[0] == "follow" and st[1] == of for st in steps):  # and each follows the one ahead
+                    steps = [(st[0], chained, *st[2:]) if st[0] == "follow" and st[1] == of else st for st in steps]
+                    targets = [st[1] for st in steps if st[1]]
+                    guide = _guide(ag, steps, movement, speed)
+                of = chained
         deps[ag.id] = set(targets) | ({of} if of else set())
         agents_out.append({
             "id": ag.id, "name": ag.name, "type": ag.type, "category": ag.category, "movement": movement,
