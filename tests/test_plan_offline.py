@@ -162,6 +162,12 @@ def test_a_queue_and_a_convoy_line_up_one_behind_another():
         oracle_answer("A car waits in line.")
 
 
+def test_greetings_we_cannot_simulate_are_carried_as_behaviour_labels():
+    _, ans = _movements("Two pedestrians walk towards each other and shake hands.")
+    assert [a["movement"] for a in ans["agents"]] == ["walk_sidewalk"] * 2
+    assert all("shaking hands" in a["guide"] for a in ans["agents"])  # a label, not dropped
+
+
 def test_walking_beside_someone_stays_beside_them():
     from chatdyn.map import load_map
     from chatdyn.plan.planner import plan_scene

@@ -138,7 +138,8 @@ BEHAVIOR_VERBS = {
     "sneeze", "wear", "push_stroller", "whistle", "kick", "throw", "catch", "bounce", "juggle", "film",
     "photograph", "take_photo", "tie", "search", "stumble", "hail", "signal", "greet", "smile", "frown",
     "play", "lean", "kneel", "crouch", "squat", "bend", "pick", "peer", "watch", "observe", "stare", "yell",
-    "scream", "type", "sip", "munch", "chew", "hum", "rummage", "fidget", "stagger", "sway", "shiver",
+    "scream", "type", "sip", "munch", "chew", "hum", "rummage", "fidget", "stagger", "sway", "shiver", "shake",
+    "bow", "salute", "beckon",
 }
 # Placement and manner words the lexicon knows but that are not movements.
 KNOWN_EXTRA = {
