@@ -439,6 +439,11 @@ def _type0(graph, cur: Cursor, kp: dict, kind: str, fp: Footprint, actor, what):
     return pts, cur
 
 
+def _sides(side: str) -> tuple[str, ...]:
+    """The sides a same-direction lane change may take: "either" tries left, then right."""
+    return ("left", "right") if side == "either" else (side,)
+
+
 def _type1(graph, cur: Cursor, kp: dict, kind: str, fp: Footprint, actor, what):
     rel = kp.get("relation")
     dist = float(kp.get("distance", 15.0 if kind == "vehicle" else 1.5))
@@ -453,11 +458,8 @@ def _type1(graph, cur: Cursor, kp: dict, kind: str, fp: Footprint, actor, what):
     if rel == "same_direction_adjacent":
         side = kp.get("side", "left")
         kinds = DRIVING if kind == "vehicle" else ("sidewalk",)
-        sl = None
-        for s in (("left", "right") if side == "either" else (side,)):
-            sl = side_lane(graph, cur.lane, cur.sign, s, kinds=kinds, same_only=True)
-            if sl is not None:
-                break
+        sl = next((x for s in _sides(side) if (x := side_lane(graph, cur.lane, cur.sign, s, kinds=kinds,
+                                                              same_only=True)) is not None), None)
         if sl is None:
             where = "beside" if side == "either" else f"to the {side} of"
             raise _fail(actor, what, f"no same-direction lane {where} lane {cur.lane} on {graph.source}")
@@ -680,8 +682,7 @@ def lane_supports(graph: LaneGraph, cur: Cursor, keypoints: list[dict], kind: st
             side = kp.get("side", "left")
             key = ("same", cur.lane, side)
             if key not in cache:
-                cache[key] = any(side_lane(graph, cur.lane, 1, s, same_only=True) is not None
-                                 for s in (("left", "right") if side == "either" else (side,)))
+                cache[key] = any(side_lane(graph, cur.lane, 1, s, same_only=True) is not None for s in _sides(side))
         elif t == 1 and kp.get("relation") == "opposite_direction_adjacent":
             key = ("opp", cur.lane)
             if key not in cache:

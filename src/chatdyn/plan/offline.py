@@ -1075,6 +1075,9 @@ class Understanding:
             found = True  # "... before reaching the crossing": the movement already said
         _check_unknown_targets(items, used, clause_text)
         targets_seen = []
+        queue = any(intent == "queue" for intent, _ in placement)
+        if queue and len(owners) < 2:
+            raise PlanError(f"clause '{clause_text}': a queue needs two or more participants")
         for owner in owners:
             ag = self.scene.get(owner)
             # where it starts first: a movement may refer to it ("the car behind it overtakes")
@@ -1094,13 +1097,9 @@ class Understanding:
                             tid = others[0]
                     if tid is not None or intent in ("oncoming", "crossing"):
                         ag.start_relation, ag.start_of = intent, tid
-            queue = any(intent == "queue" for intent, _ in placement)
-            if queue:  # one behind another: "behind the bus" places the first, the rest follow in line
-                if len(owners) < 2:
-                    raise PlanError(f"clause '{clause_text}': a queue needs two or more participants")
-                k = owners.index(owner)
-                if k > 0:
-                    ag.start_relation, ag.start_of = "behind", owners[k - 1]
+            k = owners.index(owner)
+            if queue and k > 0:  # one behind another: "behind the bus" places the first, the rest line up
+                ag.start_relation, ag.start_of = "behind", owners[k - 1]
             for _, intent, target in sorted(movements, key=lambda r: r[0]):
                 if queue and intent == "static" and ag.type == "vehicle":
                     intent = "stop"  # "wait in a queue": stopped in the lane, not parked at the kerb

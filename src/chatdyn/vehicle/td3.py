@@ -372,12 +372,12 @@ def keep_best(best: dict, actor: dict, stats, score, iteration) -> dict:
     return jax.tree.map(lambda a, b: jnp.where(better, a, b), new, best)
 
 
-def final_params(config: TD3Config, ts: TrainState) -> dict:
+def final_params(config: TD3Config, current: dict, best: dict) -> dict:
     """What ships: the best evaluated policy under config.select_best (once one was evaluated),
-    else the current one. Unbatched state only (make_train splits variants first)."""
-    if config.select_best and bool(jnp.isfinite(ts.best["score"])):
-        return {"actor": ts.best["actor"], "stats": ts.best["stats"]}
-    return shipped_params(ts)
+    else the current one (one variant's `shipped_params` and `TrainState.best`)."""
+    if config.select_best and bool(jnp.isfinite(best["score"])):
+        return {"actor": best["actor"], "stats": best["stats"]}
+    return current
 
 
 def _ckpt_view(config: TD3Config, ts: TrainState) -> TrainState:
@@ -462,19 +462,18 @@ def make_train(config: TD3Config, ckpt_dir: str | Path | None = None, minutes: f
                 log(f"stopping after {minutes} min at iteration {it}")
                 break
         iteration = int(jnp.max(ts.iteration))
-        pick = lambda i: jax.tree.map(lambda a: a[i], {"actor": ts.actor, "stats": ts.stats, "best": ts.best})
-        parts = {name: pick(i) for i, name in enumerate(names)} if names else \
-            {None: {"actor": ts.actor, "stats": ts.stats, "best": ts.best}}
-        params, selected = {}, {}
-        for name, p in parts.items():
-            view = dataclasses.replace(ts, actor=p["actor"], stats=p["stats"], best=p["best"])
-            params[name] = final_params(config, view)
-            if config.select_best:
-                selected[name] = {"iteration": int(p["best"]["iteration"]), "score": float(p["best"]["score"])}
+        current, best = shipped_params(ts), ts.best
+        chosen = lambda b: {"iteration": int(b["iteration"]), "score": float(b["score"])}
         out = {"history": history, "iteration": iteration, "state": ts}
+        if not names:
+            if config.select_best:
+                out["selected"] = chosen(best)
+            return final_params(config, current, best), out
+        part = lambda tree, i: jax.tree.map(lambda a: a[i], tree)
+        params = {n: final_params(config, part(current, i), part(best, i)) for i, n in enumerate(names)}
         if config.select_best:
-            out["selected"] = selected if names else selected[None]
-        return (params if names else params[None]), out
+            out["selected"] = {n: chosen(part(best, i)) for i, n in enumerate(names)}
+        return params, out
 
     return train
 
