@@ -33,7 +33,7 @@ def test_tiny_train_learns_checkpoints_and_resumes(tmp_path):
 @pytest.mark.slow
 def test_variants_train_side_by_side(tmp_path):
     base = td3.CONFIGS["tiny"]
-    cfg = dataclasses.replace(base, iterations=20, select_best=True, eval_every=1)
+    cfg = dataclasses.replace(base, iterations=20, select_best=True, eval_every=1, policy_avg=0.3)
     envs = {"ours": cfg.env,
             "xu": dataclasses.replace(cfg.env, history=False, pad_history=True, action_mode="direct", alpha=0.0)}
     params, out = td3.make_train(cfg, log=lambda *_: None, envs=envs)(jax.random.PRNGKey(0))
@@ -44,22 +44,31 @@ def test_variants_train_side_by_side(tmp_path):
     a, b = (jax.tree.leaves(params[k]["actor"]) for k in ("ours", "xu"))
     assert any(float(np.max(np.abs(np.asarray(x) - np.asarray(y)))) > 0 for x, y in zip(a, b))
     # select_best: each variant ships the actor of its lowest validation score among the evaluations
+    # of the live actor and of its Polyak average (policy_avg)
+    state = out["state"]
     for k in ("ours", "xu"):
-        scores = {m["iteration"]: m[f"{k}/eval_pos_err"] + m[f"{k}/eval_vel_err"] for m in out["history"]}
+        scores = {(m["iteration"], avg): m[f"{k}/{pre}eval_pos_err"] + m[f"{k}/{pre}eval_vel_err"]
+                  for m in out["history"] for avg, pre in ((False, ""), (True, "avg_"))}
         sel = out["selected"][k]
-        assert sel["iteration"] == min(scores, key=scores.get)
+        assert (sel["iteration"], sel["averaged"]) == min(scores, key=scores.get)
         assert sel["score"] == pytest.approx(min(scores.values()), rel=1e-5)
         i = list(params).index(k)
-        best = jax.tree.map(lambda a: np.asarray(a[i]), out["state"].best["actor"])
+        best = jax.tree.map(lambda a: np.asarray(a[i]), state.best["actor"])
         assert all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(best), jax.tree.leaves(params[k]["actor"])))
+    # the average trails the live actor: different weights, none of them non-finite
+    live, avg = jax.tree.leaves(state.actor), jax.tree.leaves(state.avg_actor)
+    assert any(float(np.max(np.abs(np.asarray(x) - np.asarray(y)))) > 0 for x, y in zip(live, avg))
+    assert all(np.isfinite(np.asarray(x)).all() for x in avg)
 
 
 def test_keep_best_keeps_the_lower_score():
-    best = {"actor": {"w": np.zeros(2)}, "stats": np.zeros(1), "score": np.float32(1.0), "iteration": np.int32(5)}
+    best = {"actor": {"w": np.zeros(2)}, "stats": np.zeros(1), "score": np.float32(1.0), "iteration": np.int32(5),
+            "averaged": np.bool_(False)}
     worse = td3.keep_best(best, {"w": np.ones(2)}, np.ones(1), np.float32(2.0), np.int32(6))
     assert float(worse["score"]) == 1.0 and int(worse["iteration"]) == 5 and not np.asarray(worse["actor"]["w"]).any()
-    better = td3.keep_best(best, {"w": np.ones(2)}, np.ones(1), np.float32(0.5), np.int32(7))
+    better = td3.keep_best(best, {"w": np.ones(2)}, np.ones(1), np.float32(0.5), np.int32(7), True)
     assert float(better["score"]) == 0.5 and int(better["iteration"]) == 7 and np.asarray(better["actor"]["w"]).all()
+    assert bool(better["averaged"]) and not bool(worse["averaged"])
 
 
 def test_variants_must_share_the_observation_size():

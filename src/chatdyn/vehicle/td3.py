@@ -89,6 +89,10 @@ class TD3Config:
     # references instead of the last one: late in training that error still swings by half between
     # evaluations a few thousand updates apart (0.037-0.056 m in the session-7 sweep)
     select_best: bool = False
+    # rate (per actor update) of a slow Polyak average of the actor weights. With select_best the
+    # average is scored beside the live actor at every evaluation and either may ship: averaging
+    # over a few hundred iterations smooths the swings the live actor shows late in training.
+    policy_avg: float = 0.0
     ckpt_buffer: bool = True  # include the replay buffer in checkpoints (exact resume)
     ckpt_every: int = 5  # chunks
 
@@ -111,7 +115,9 @@ CONFIGS = {
     # one GPU
     # select_best on 256 validation plans: across the second half of a CPU run their score and the held-out
     # one correlate at 0.995 and pick the held-out best (at 64 plans the choice was no better than the last)
-    "full": TD3Config(num_envs=1024, batch_size=2048, ckpt_buffer=False, eval_every=1, select_best=True, eval_refs=256),
+    # policy_avg 0.001 per actor update: an average over about 500 iterations
+    "full": TD3Config(num_envs=1024, batch_size=2048, ckpt_buffer=False, eval_every=1, select_best=True, eval_refs=256,
+                      policy_avg=0.001),
 }
 
 
@@ -130,8 +136,10 @@ class TrainState:
     key: jax.Array
     iteration: jax.Array
     variant: jax.Array  # index into the env variants trained side by side (0 when alone)
-    # the best evaluated policy so far (config.select_best): {"actor", "stats", "score", "iteration"}
+    # the best evaluated policy so far (config.select_best): {"actor", "stats", "score", "iteration",
+    # "averaged" (whether it was the Polyak average)}
     best: dict
+    avg_actor: dict  # config.policy_avg's slow average of the actor (the actor itself while off)
 
 
 def networks(config: TD3Config):
@@ -185,7 +193,7 @@ def state_specs(state_axis: int = 0, buffer: bool = True) -> TrainState:
     rows, rep = par.P(*lead, par.DATA), par.P()
     buf = replay.Replay({k: rows for k in ("obs", "action", "reward", "next_obs", "discount")}, rep, rep) \
         if buffer else None
-    return TrainState(rep, rep, rep, rep, rep, rep, rep, buf, rows, rep, rep, rep, rep)
+    return TrainState(rep, rep, rep, rep, rep, rep, rep, buf, rows, rep, rep, rep, rep, rep)
 
 
 def make_fns(config: TD3Config, envs: tuple | None = None, mesh=None):
@@ -239,10 +247,11 @@ def make_fns(config: TD3Config, envs: tuple | None = None, mesh=None):
         row = {"obs": jnp.zeros(obs_dim), "action": jnp.zeros(2), "reward": jnp.zeros(()),
                "next_obs": jnp.zeros(obs_dim), "discount": jnp.zeros(())}
         stats = normalize.init(obs_dim)
-        best = {"actor": aparams, "stats": stats, "score": jnp.full((), jnp.inf), "iteration": jnp.zeros((), jnp.int32)}
+        best = {"actor": aparams, "stats": stats, "score": jnp.full((), jnp.inf), "iteration": jnp.zeros((), jnp.int32),
+                "averaged": jnp.zeros((), bool)}
         return TrainState(aparams, cparams, aparams, cparams, actor_tx.init(aparams), critic_tx.init(cparams),
                           stats, replay.init(config.buffer_size, row), env_state, k_s,
-                          jnp.zeros((), jnp.int32), variant, best)
+                          jnp.zeros((), jnp.int32), variant, best, aparams)
 
     def env_step(ts: TrainState, key, pool):
         k_noise, k_rand, k_reset = jax.random.split(key, 3)
@@ -290,9 +299,10 @@ def make_fns(config: TD3Config, envs: tuple | None = None, mesh=None):
         l, g = par.pmean(jax.value_and_grad(loss)(ts.actor))
         upd, aopt = actor_tx.update(g, ts.actor_opt, ts.actor)
         aparams = optax.apply_updates(ts.actor, upd)
-        soft = lambda t, s: jax.tree.map(lambda x, y: (1 - config.tau) * x + config.tau * y, t, s)
+        soft = lambda t, s, rate=config.tau: jax.tree.map(lambda x, y: (1 - rate) * x + rate * y, t, s)
+        avg = soft(ts.avg_actor, aparams, config.policy_avg) if config.policy_avg > 0 else aparams
         return dataclasses.replace(ts, actor=aparams, actor_opt=aopt, target_actor=soft(ts.target_actor, aparams),
-                                   target_critic=soft(ts.target_critic, ts.critic)), l
+                                   target_critic=soft(ts.target_critic, ts.critic), avg_actor=avg), l
 
     def learn(ts: TrainState, key):
         def block(ts, k):
@@ -304,7 +314,7 @@ def make_fns(config: TD3Config, envs: tuple | None = None, mesh=None):
             return ts, (jnp.mean(cl), al)
 
         n_blocks = config.critic_updates // config.policy_delay
-        learned = ("actor", "critic", "target_actor", "target_critic", "actor_opt", "critic_opt")
+        learned = ("actor", "critic", "target_actor", "target_critic", "actor_opt", "critic_opt", "avg_actor")
 
         def run(ts):
             new, (cl, al) = jax.lax.scan(block, ts, jax.random.split(key, n_blocks))
@@ -360,15 +370,16 @@ def make_fns(config: TD3Config, envs: tuple | None = None, mesh=None):
     return init, chunk, evaluate
 
 
-def shipped_params(ts: TrainState) -> dict:
-    """The current policy."""
-    return {"actor": ts.actor, "stats": ts.stats}
+def shipped_params(ts: TrainState, averaged: bool = False) -> dict:
+    """The current policy (or, `averaged`, the Polyak average of its actor)."""
+    return {"actor": ts.avg_actor if averaged else ts.actor, "stats": ts.stats}
 
 
-def keep_best(best: dict, actor: dict, stats, score, iteration) -> dict:
-    """`best` replaced by the current policy where its validation score is lower."""
+def keep_best(best: dict, actor: dict, stats, score, iteration, averaged=False) -> dict:
+    """`best` replaced by the given policy where its validation score is lower."""
     better = score < best["score"]
-    new = {"actor": actor, "stats": stats, "score": score, "iteration": iteration}
+    new = {"actor": actor, "stats": stats, "score": score, "iteration": iteration,
+           "averaged": jnp.asarray(averaged, bool) & jnp.ones_like(better)}
     return jax.tree.map(lambda a, b: jnp.where(better, a, b), new, best)
 
 
@@ -411,14 +422,14 @@ def make_train(config: TD3Config, ckpt_dir: str | Path | None = None, minutes: f
         init_all = jax.jit(lambda key, pool: jax.vmap(lambda v: init(key, pool, v))(variants), out_shardings=shardings)
         chunk_j = jax.jit(jax.vmap(chunk, in_axes=(0, None)), donate_argnums=0)
         eval_j = jax.jit(jax.vmap(evaluate, in_axes=(0, None, 0)))
-        evaluate_all = lambda ts: eval_j(shipped_params(ts), eval_refs, ts.variant)
-        keep_j = jax.jit(jax.vmap(keep_best))
+        evaluate_all = lambda ts, avg=False: eval_j(shipped_params(ts, avg), eval_refs, ts.variant)
+        keep_j = jax.jit(jax.vmap(keep_best, in_axes=(0, 0, 0, 0, 0, None)), static_argnums=5)
     else:
         init_all = jax.jit(init, out_shardings=shardings)
         chunk_j = jax.jit(chunk, donate_argnums=0)
         eval_j = jax.jit(evaluate)
-        evaluate_all = lambda ts: eval_j(shipped_params(ts), eval_refs)
-        keep_j = jax.jit(keep_best)
+        evaluate_all = lambda ts, avg=False: eval_j(shipped_params(ts, avg), eval_refs)
+        keep_j = jax.jit(keep_best, static_argnums=5)
 
     def row(m: dict) -> dict:
         if not names:
@@ -448,9 +459,16 @@ def make_train(config: TD3Config, ckpt_dir: str | Path | None = None, minutes: f
             if eval_every and ((c + 1) % eval_every == 0 or c + 1 == n_chunks):
                 ev = evaluate_all(ts)
                 m.update(row(ev))
+                if config.policy_avg > 0:
+                    ev_avg = evaluate_all(ts, True)
+                    m.update(row({f"avg_{k}": v for k, v in ev_avg.items()}))
                 if config.select_best:  # only the policy's few arrays pass through: no copy of the buffer
                     score = ev["eval_pos_err"] + ev["eval_vel_err"]
-                    ts = dataclasses.replace(ts, best=keep_j(ts.best, ts.actor, ts.stats, score, ts.iteration))
+                    best = keep_j(ts.best, ts.actor, ts.stats, score, ts.iteration, False)
+                    if config.policy_avg > 0:
+                        score = ev_avg["eval_pos_err"] + ev_avg["eval_vel_err"]
+                        best = keep_j(best, ts.avg_actor, ts.stats, score, ts.iteration, True)
+                    ts = dataclasses.replace(ts, best=best)
             history.append(m)
             log(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in m.items()))
             out_of_time = minutes is not None and time.time() - t0 > 60 * minutes
@@ -463,7 +481,8 @@ def make_train(config: TD3Config, ckpt_dir: str | Path | None = None, minutes: f
                 break
         iteration = int(jnp.max(ts.iteration))
         current, best = shipped_params(ts), ts.best
-        chosen = lambda b: {"iteration": int(b["iteration"]), "score": float(b["score"])}
+        chosen = lambda b: {"iteration": int(b["iteration"]), "score": float(b["score"]),
+                            "averaged": bool(b["averaged"])}
         out = {"history": history, "iteration": iteration, "state": ts}
         if not names:
             if config.select_best:
