@@ -259,3 +259,12 @@ def test_deterministic():
     a = oracle_answer("A taxi picks up a man waiting at the kerb while a bus turns right.")
     b = oracle_answer("A taxi picks up a man waiting at the kerb while a bus turns right.")
     assert a == b
+
+
+def test_unknown_words_beside_a_known_movement_are_named_in_the_notes():
+    ans, notes = oracle_answer("A man walks along the sidewalk and frobnicates.")
+    assert [(a["type"], a["movement"]) for a in ans["agents"]] == [("pedestrian", "walk_sidewalk")]
+    assert any(n.startswith("not read") and "'frobnicates'" in n for n in notes)
+    # openers, single letters ('T-junction') and the vocabulary's own words raise no such note
+    _, notes = oracle_answer("A lorry turns left at the T-junction; meanwhile a woman crosses the street.")
+    assert not any(n.startswith("not read") for n in notes)

@@ -302,6 +302,12 @@ SUPPORTED_SUMMARY = (
 )
 
 
+# words a clause may open with before its subject ("meanwhile, a taxi ...")
+CLAUSE_OPENERS = frozenset({"there", "is", "are", "also", "then", "now", "suddenly", "first", "next", "meanwhile",
+                            "finally", "later", "at", "same", "time", "once", "soon", "immediately", "afterward",
+                            "afterwards", "simultaneously"})
+
+
 def _build_known() -> tuple[set[str], dict[str, str]]:
     words: set[str] = set(VEHICLE_NOUNS) | set(PEDESTRIAN_NOUNS) | ADJECTIVES | KNOWN_EXTRA | VEHICLE_MOTION
     words |= PEDESTRIAN_MOTION | BEHAVIOR_VERBS | SPEED_UP | SLOW_DOWN_ADV | set(NUMBER_WORDS) | set(VAGUE_COUNTS)
@@ -865,7 +871,23 @@ class Understanding:
         for a, b in spans:
             sub = [m for m in mentions if a <= m.start and m.end <= b]
             self._clause(tokens, a, b, sub)
+        self._note_unread(tokens, mentions)
         return self.scene
+
+    def _note_unread(self, tokens, mentions) -> None:
+        """Words outside every participant phrase that the vocabulary does not hold played no part
+        in the plan: say which ('walks and frobnicates' walks; the note names 'frobnicates')."""
+        inside = {k for m in mentions for k in range(m.start, m.end)}
+        unread = []
+        for k, t in enumerate(tokens):
+            if k in inside or not t.surface.isalpha() or len(t.surface) < 2 or t.corrected or t.surface in CLAUSE_OPENERS:
+                continue  # single letters: 'T' of 'T-junction'; openers only order the clauses
+            if t.lemma in KNOWN_WORDS or t.surface in KNOWN_FORMS or t.surface in STOPWORDS or t.lemma in STOPWORDS:
+                continue
+            if t.surface not in unread:
+                unread.append(t.surface)
+        if unread:
+            self.scene.notes.append("not read (not in the offline vocabulary): " + ", ".join(f"'{w}'" for w in unread))
 
     def _clause(self, tokens, a, b, mentions):
         text = " ".join(t.surface for t in tokens[a:b])
@@ -877,9 +899,7 @@ class Understanding:
             self.clause_opener = tokens[a - 1].surface
         # Subject: a mention at the start of the clause (allowing 'there is', 'and', adverbs).
         i = a
-        while i < b and tokens[i].surface in ("there", "is", "are", "also", "then", "now", "suddenly", "first",
-                                              "next", "meanwhile", "finally", "later", "at", "same", "time", "once",
-                                              "soon", "immediately", "afterward", "afterwards", "simultaneously"):
+        while i < b and tokens[i].surface in CLAUSE_OPENERS:
             i += 1
         subject_mentions = []
         k = 0
