@@ -130,3 +130,12 @@ def test_crowded_scene_redraws_start_poses():
     plan = plan_scene(text, "procedural:intersection", seed=10, duration=20.0)
     assert {a.id for a in plan.actors} == {"taxi_0", "ped_0", "car_0", "truck_0"}
     assert plan.notes[0].startswith("start poses drawn 2 times") and "car_0" in plan.notes[0]
+
+
+def test_a_start_that_cannot_be_where_it_was_asked_is_named_in_the_notes():
+    # the intersection's approach holds three of a queue: the fourth car starts elsewhere, and says so
+    plan = plan_scene("Four cars wait in a queue.", "procedural:intersection", seed=0)
+    moved = [n for n in plan.notes if n.startswith("car_3: no start behind car_2")]
+    assert len(moved) == 1 and "nearest start" in moved[0]
+    assert not any("no start behind" in n for n in plan_scene("Three cars wait in a queue.", "procedural:intersection",
+                                                               seed=0).notes)

@@ -281,6 +281,7 @@ def _candidates(scene: Scene, agent: dict, answer: dict, fp, dep_plan) -> list[t
               if kp.lane_supports(g, c, kps, kind, scene.lane_cache)]
     if direct:
         return [(0.0 + 0.5 * i, c) for i, c in enumerate(direct)]
+    _note_relation_fallback(scene, agent, rel, ref)
     pool = kp.vehicle_candidates(g) if kind == "vehicle" else kp.pedestrian_candidates(g)
     out = []
     mv = agent["movement"]
@@ -438,6 +439,17 @@ def _relation_prescore(scene: Scene, c: kp.Cursor, kind: str, rel: str, ref: Act
     return 0.0
 
 
+def _note_relation_fallback(scene: Scene, agent: dict, rel: str, ref: ActorPlan | None) -> None:
+    """No exact start behind / ahead of / beside `ref` (no room on its lane, or none that suits the
+    movement): the nearest start that does is used, and the plan's notes say so."""
+    if ref is None or rel not in ("behind", "ahead", "beside"):
+        return
+    note = (f"{agent['id']}: no start {rel.replace('_', ' ')} {ref.id} suits its movement on this map "
+            f"(no room on that lane, or the lane does not lead there); it starts at the nearest start that does")
+    if note not in scene.notes:
+        scene.notes.append(note)
+
+
 def _relative_starts(scene: Scene, agent: dict, fp, rel: str, ref: ActorPlan | None) -> list[kp.Cursor]:
     """Exact starts for 'behind', 'ahead' and 'beside' another agent."""
     if ref is None or rel not in ("behind", "ahead", "beside"):
@@ -553,6 +565,8 @@ def _place_static(scene: Scene, agent: dict, fp, dep_plan):
     ref = scene.plans.get(of) if of else dep_plan
     direct = _relative_starts(scene, agent, fp, rel, ref)
     cands: list[tuple[float, kp.Cursor]] = []
+    if not direct:
+        _note_relation_fallback(scene, agent, rel, ref)
     if direct:
         cands = [(0.5 * i, c) for i, c in enumerate(direct)]
     elif kind == "vehicle":
