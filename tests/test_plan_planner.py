@@ -12,6 +12,7 @@ from chatdyn.cli import main
 from chatdyn.errors import PlanError
 from chatdyn.map import load_map
 from chatdyn.plan import collisions
+from chatdyn.plan.offline import oracle_answer
 from chatdyn.plan.planner import PlanFailure, plan_scene, plan_scenes
 from chatdyn.schema import ScenePlan, load_plan
 
@@ -139,3 +140,27 @@ def test_a_start_that_cannot_be_where_it_was_asked_is_named_in_the_notes():
     assert len(moved) == 1 and "nearest start" in moved[0]
     assert not any("no start behind" in n for n in plan_scene("Three cars wait in a queue.", "procedural:intersection",
                                                                seed=0).notes)
+
+
+def test_waiting_at_a_place_starts_there():
+    g = load_map("procedural:intersection")
+    plan = plan_scene("A car waits at the traffic light and a woman waits at the crosswalk.", "procedural:intersection",
+                      seed=0)
+    car, woman = plan.actors
+    assert [a["start"]["relation"] for a in oracle_answer(plan.instruction)[0]["agents"]] == ["at_junction",
+                                                                                             "at_crosswalk"]
+    start = car.keypoints[0]
+    lane = g.lanes[start["lane"]]
+    assert lane.kind == "driving" and any(g.lanes[x].is_intersection for x in lane.successors)
+    # facing the junction, stopped with its front before the crosswalk that crosses its lane
+    xw = [g.lanes[x] for x in g.kind_ids("crosswalk")]
+    s_car = g.frenet(start["lane"], [start["x"], start["y"]])[0]
+    front = s_car + car.length / 2
+    s_xw = min((g.frenet(start["lane"], np.mean(x.centerline, axis=0))[0] for x in xw), key=lambda v: abs(v - front))
+    assert 0.0 < (s_xw - 1.5) - front < 1.5
+    assert float(np.ptp(car.trajectory.x)) == 0.0 and float(car.trajectory.speed.max()) == 0.0
+    w = woman.keypoints[0]
+    assert w["lane"].startswith("xwalk") or min(np.linalg.norm(np.asarray(x.centerline) - [w["x"], w["y"]], axis=-1).min()
+                                                for x in xw) < 2.0
+    with pytest.raises(PlanError, match="no junction on procedural:straight"):
+        plan_scene("A car waits at the junction.", "procedural:straight", seed=0)

@@ -28,6 +28,8 @@ VEHICLE_MOVEMENTS = ("static", "straight", "turn_left", "turn_right", "u_turn", 
 # "either": whichever same-direction lane the road has beside the vehicle (left first)
 LANE_SIDES = ("left", "right", "either")
 PEDESTRIAN_MOVEMENTS = ("static", "walk_sidewalk", "cross_road", "follow")
+# start relations that name a place rather than another agent (start.of is null)
+PLACE_RELATIONS = ("at_junction", "at_crosswalk")
 VEHICLE_CATEGORIES = ("car", "taxi", "truck", "bus", "van", "motorcycle", "bicycle")
 PEDESTRIAN_CATEGORIES = ("adult", "child")
 DEPEND_KINDS = ("start", "end", "trajectory", "none")
@@ -147,7 +149,7 @@ def validate_oracle(answer: dict) -> None:
         if st["of"] is not None:
             if st["of"] not in by_id or st["of"] == a["id"]:
                 raise ValueError(f"agent {a['id']}: start.of must name another agent, not {st['of']!r}")
-        elif st["relation"] not in ("none", "oncoming", "crossing"):
+        elif st["relation"] not in ("none", "oncoming", "crossing", *PLACE_RELATIONS):
             raise ValueError(f"agent {a['id']}: start relation {st['relation']} needs start.of (the other agent)")
     for it in answer["interactions"]:
         x, y = it["actors"]

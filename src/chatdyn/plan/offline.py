@@ -23,6 +23,7 @@ from typing import Any
 import orjson
 
 from ..errors import PlanError
+from .agents import PLACE_RELATIONS
 
 # ------------------------------------------------------------------------------------------ lexicon
 
@@ -285,6 +286,10 @@ PLACEMENT_PATTERNS: list[Pattern] = [
     *_p("near", ["near @", "close to @", "by @", "at @", "nearby @", "waiting for @"]),
     *_p("opposite_side", ["on other side of ~ road|street", "across ~ road|street from @", "opposite side",
                           "on far side", "across from @"]),
+    # places a static agent waits at (start relations without another agent)
+    *_p("at_junction", ["at|by|near|on|before ~ intersection|junction|crossroad|crossroads|trafficlight|stopline|"
+                        "stopsign|corner"]),
+    *_p("at_crosswalk", ["at|by|near|before|beside ~ crosswalk"]),
     *_p("lane_left", ["in|on|from|using ~ left lane", "leftmost lane", "inner lane", "fast lane", "overtaking lane"]),
     *_p("lane_right", ["in|on|from|using ~ right lane", "rightmost lane", "outer lane", "slow lane", "kerb lane",
                        "curb lane"]),
@@ -616,6 +621,7 @@ class AgentDraft:
     start_relation: str = "none"
     start_of: str | None = None
     lane: str = "any"
+    place: str | None = None  # "at_junction" / "at_crosswalk": where it waits, if it stays put
     implied: list = field(default_factory=list)  # default movements from how others treat it
     group: int | None = None
 
@@ -1108,6 +1114,8 @@ class Understanding:
                     tid = tids[0] if tids else None
                 if intent in ("lane_left", "lane_right"):
                     ag.lane = intent.split("_")[1]
+                elif intent in PLACE_RELATIONS:
+                    ag.place = ag.place or intent
                 elif intent == "queue":
                     continue  # below, after the group's other placements
                 elif ag.start_relation == "none" or tid is not None:
@@ -1462,6 +1470,8 @@ def draft_to_oracle(scene: SceneDraft, instruction: str) -> dict:
             of = others[0] if others else None
             if of is None:
                 rel = "none"
+        if rel == "none" and movement == "static" and ag.place:  # "a car waits at the junction"
+            rel = ag.place
         if rel == "behind" and of is not None:  # "two cars follow a bus": in line, not on one spot
             chained = behind_last.get(of)
             behind_last[of] = ag.id

@@ -554,6 +554,72 @@ def _full_score(scene: Scene, agent: dict, answer: dict, fp, traj: Trajectory, r
     return score
 
 
+def _place_starts(scene: Scene, kind: str, fp, rel: str) -> list[tuple[float, kp.Cursor]]:
+    """(pre-score, start) for a static agent waiting at a place: a vehicle at the stop line of a
+    lane into a junction (a crosswalk: the one whose stop line is nearest a crosswalk), facing it,
+    with starts a car length further back in case that spot is taken; a pedestrian on the kerb at
+    a crosswalk's end facing the road (a corner: the same, on maps with crosswalks), else on the
+    sidewalk nearest the junction."""
+    g = scene.graph
+    xwalks = [np.asarray(e[1]) for e in kp.crosswalk_ends(g)]
+    junctions = [np.asarray(g.lanes[lid].centerline) for lid in g.lanes if g.lanes[lid].is_intersection]
+
+    def near(p, pts) -> float:
+        return min((float(np.min(np.linalg.norm(np.atleast_2d(q) - p, axis=-1))) for q in pts), default=math.inf)
+
+    out = []
+    if kind == "vehicle":
+        for lid in g.kind_ids(DRIVING):
+            lo = g.lanes[lid]
+            if lo.is_intersection:
+                continue
+            for stop in _stop_lines(g, lid, rel):
+                for k in range(3):  # the front 0.5 m before the line; then one and two car lengths back
+                    st = stop - 0.5 - fp.length / 2 - k * (fp.length + 2.0)
+                    if st < fp.length / 2:
+                        break
+                    c = kp.cursor_at(g, lid, float(st), 1, 0.0)
+                    score = 0.02 * float(np.linalg.norm(c.xy - scene.focus)) + 2.0 * k
+                    out.append((score + float(scene.rng.uniform(0, 1.5)), c))
+    else:
+        for c in kp.pedestrian_candidates(g):
+            if c.at_crosswalk:
+                score = 0.0
+            else:
+                score = 2.0 + (near(c.xy, xwalks) if xwalks else near(c.xy, junctions))
+            score += 0.02 * float(np.linalg.norm(c.xy - scene.focus)) + float(scene.rng.uniform(0, 1.5))
+            out.append((score, c))
+    if not out:
+        what = {"at_junction": "no lane ends at a junction", "at_crosswalk": "no crosswalk crosses a lane"}[rel]
+        raise PlanError(f"no {rel[3:]} on {g.source} to wait at ({what if kind == 'vehicle' else 'no sidewalk'})")
+    return out
+
+
+def _stop_lines(g: LaneGraph, lane: str, rel: str) -> list[float]:
+    """Stations on a driving lane where a waiting vehicle's front stops: before each crosswalk
+    that crosses the lane (at_crosswalk), or at the lane's end into a junction, moved back before
+    a crosswalk that lies across its last metres (at_junction)."""
+    lo = g.lanes[lane]
+    bands = []  # (first, last) station of each crosswalk across this lane
+    for xid in g.kind_ids("crosswalk"):
+        cl = np.asarray(g.lanes[xid].centerline, float)
+        pts = np.concatenate([np.linspace(a, b, 9) for a, b in zip(cl[:-1], cl[1:])])
+        sd = [g.frenet(lane, q) for q in pts]
+        s_c, d_c = min(sd, key=lambda r: abs(r[1]))
+        if abs(d_c) < lo.width / 2 and 0.0 < s_c < lo.length:
+            half = g.lanes[xid].width / 2
+            bands.append((s_c - half, s_c + half))
+    if rel == "at_crosswalk":
+        return [a for a, _ in bands]
+    if kp.junction_distance(g, lane, lo.length) > 0.5:
+        return []  # it does not end at a junction
+    stop = lo.length
+    for a, b in sorted(bands, reverse=True):
+        if b > stop - 3.0 and a < stop:
+            stop = a
+    return [stop]
+
+
 def _head(traj: Trajectory, n: int) -> Trajectory:
     return Trajectory(t=traj.t[:n], x=traj.x[:n], y=traj.y[:n], heading=traj.heading[:n], speed=traj.speed[:n])
 
@@ -569,6 +635,8 @@ def _place_static(scene: Scene, agent: dict, fp, dep_plan):
         _note_relation_fallback(scene, agent, rel, ref)
     if direct:
         cands = [(0.5 * i, c) for i, c in enumerate(direct)]
+    elif rel in agents.PLACE_RELATIONS:
+        cands = _place_starts(scene, kind, fp, rel)
     elif kind == "vehicle":
         parking = g.kind_ids(("parking", "shoulder"))
         pool = []
