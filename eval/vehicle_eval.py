@@ -1,14 +1,16 @@
 """The vehicle executor's tables: tracking error by initial speed for ours and every baseline, noise
 robustness, ablations, feasibility, obstacles, throughput. Writes eval/results/vehicle.json + .md.
 
-  python eval/vehicle_eval.py [--weights-dir DIR] [--ablation-dir DIR2] [--n 256] [--out eval/results]
+  python eval/vehicle_eval.py [--weights-dir DIR] [--ablation-dir DIR2 [DIR3 ...]] [--n 256] [--out eval/results]
 
 DIR holds ours.msgpack (default: the shipped policy) and, when trained, xu / no_filter / direct /
 no_history .msgpack; ours_beyond_grip.msgpack beside ours (the shipped pair by default) makes the
-"ours" rows the executor's two-policy tracking: plans that ask for more than the grip go to it. DIR2 (optional) holds one equal-budget set (ours and its variants trained side
-by side, `train_vehicle.py --variants ...`): the ablation table then comes from it, and Xu et al. is
-judged against the ours of the same budget. Held-out references use seeds disjoint from training
-and tuning.
+"ours" rows the executor's two-policy tracking: plans that ask for more than the grip go to it.
+DIR2 (optional) holds one equal-budget set (ours and its variants trained side by side,
+`train_vehicle.py --variants ...`): the ablation table then comes from it, and Xu et al. is judged
+against the ours of the same budget. Several such sets (independent runs) give the table as the
+mean over runs, each run's mean beside it: differences between variants smaller than the spread
+between runs are not findings. Held-out references use seeds disjoint from training and tuning.
 """
 
 from __future__ import annotations
@@ -137,7 +139,8 @@ def fmt(pe):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--weights-dir", type=Path, default=None)
-    ap.add_argument("--ablation-dir", type=Path, default=None, help="an equal-budget set for the ablation table")
+    ap.add_argument("--ablation-dir", type=Path, nargs="+", default=None,
+                    help="equal-budget sets (one per independent run) for the ablation table")
     ap.add_argument("--n", type=int, default=256, help="held-out references per initial speed")
     ap.add_argument("--throughput-n", type=int, default=4096)
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
@@ -145,7 +148,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     t_start = time.time()
     pols = load(args.weights_dir)
-    abl_pols = load(args.ablation_dir, shipped_default=False) if args.ablation_dir else None
+    abl_runs = [load(d, shipped_default=False) for d in args.ablation_dir or []]
+    abl_pols = abl_runs[0] if abl_runs else None
     if abl_pols and "xu" in abl_pols and "xu" not in pols:  # the baseline row: DIR's xu, else DIR2's
         pols["xu"] = abl_pols["xu"]
     skip = set(filter(None, args.skip.split(",")))
@@ -157,8 +161,10 @@ def main(argv=None) -> int:
            "policies": {k: {kk: m.get(kk) for kk in ("command", "variant", "iterations", "wall_s", "device")}
                         for k, (_, m) in pols.items()}}
     if abl_pols:
-        res["ablation_policies"] = {k: {kk: m.get(kk) for kk in ("command", "variant", "trained_with", "iterations",
-                                                                 "wall_s", "device")} for k, (_, m) in abl_pols.items()}
+        meta = lambda run: {k: {kk: m.get(kk) for kk in ("command", "variant", "trained_with", "iterations", "wall_s",
+                                                          "device", "selected")} for k, (_, m) in run.items()}
+        res["ablation_policies"] = meta(abl_pols)
+        res["ablation_runs"] = [{"dir": str(d), "policies": meta(r)} for d, r in zip(args.ablation_dir, abl_runs)]
         if "ours" in abl_pols and "ours" in pols:  # is the ablation's ours the tracker of the main table?
             same = jax.tree.map(lambda x, y: bool(np.array_equal(np.asarray(x), np.asarray(y))),
                                 abl_pols["ours"][0], pols["ours"][0])
@@ -182,15 +188,24 @@ def main(argv=None) -> int:
             noise[name][str(sigma)] = {"vs_given": errors(fr), "vs_clean": errors(fr, sets[10])}
     res["noise"] = noise
 
-    # 3. ablations (all speeds)
-    abl = {}
-    src, tag = (abl_pols, "ablation") if abl_pols else (pols, "main")
-    for name in [n for n in LEARNED if n in src]:
-        rows = (table.get(name) if tag == "main" else None) or [errors(run_cached(name, src, sets, v, tag))
-                                                                 for v in SPEEDS]
-        abl[name] = {str(v): {"pos": e[0], "vel": e[1]} for v, e in zip(SPEEDS, rows)}
-        abl[name]["mean"] = {"pos": float(np.mean([e[0] for e in rows])), "vel": float(np.mean([e[1] for e in rows]))}
+    # 3. ablations (all speeds); with several runs, the mean over them of the variants every run has
+    def ablation_table(src, tag):
+        out = {}
+        for name in [n for n in LEARNED if n in src]:
+            rows = (table.get(name) if tag == "main" else None) or [errors(run_cached(name, src, sets, v, tag))
+                                                                     for v in SPEEDS]
+            out[name] = {str(v): {"pos": e[0], "vel": e[1]} for v, e in zip(SPEEDS, rows)}
+            out[name]["mean"] = {"pos": float(np.mean([e[0] for e in rows])), "vel": float(np.mean([e[1] for e in rows]))}
+        return out
+
+    per_run = [ablation_table(r, f"ablation{i}") for i, r in enumerate(abl_runs)] or [ablation_table(pols, "main")]
+    shared = [n for n in per_run[0] if all(n in t for t in per_run)]
+    abl = {n: {k: {q: float(np.mean([t[n][k][q] for t in per_run])) for q in ("pos", "vel")} for k in per_run[0][n]}
+           for n in shared}
     res["ablation"] = abl
+    if len(abl_runs) > 1:
+        for r, t in zip(res["ablation_runs"], per_run):
+            r["table"] = t
 
     # 4. feasibility of the output vs the raw plan (all speeds pooled)
     lim = dyn.Limits()
@@ -271,9 +286,9 @@ def main(argv=None) -> int:
             res["throughput_ratio_ours_over_mpc"] = thr.get("ours", 0) / thr.get("mpc", np.inf)
             tg["throughput >= 1000 x MPC"] = thr.get("ours", 0) >= 1000 * thr.get("mpc", np.inf)
             tg["noise 0.03: better than MPC"] = noise["ours"]["0.03"]["vs_given"][0] < noise["mpc"]["0.03"]["vs_given"][0]
-    if abl_pols and "ours" in abl and "xu" in abl:
+    if abl_pols and "ours" in abl and "xu" in abl:  # in every run, not only on average
         tg["better than Xu et al. at equal budget (ablation table, pos, every speed)"] = all(
-            abl["ours"][str(v)]["pos"] < abl["xu"][str(v)]["pos"] for v in SPEEDS)
+            t["ours"][str(v)]["pos"] < t["xu"][str(v)]["pos"] for t in per_run for v in SPEEDS)
     res["targets"] = tg
     res["wall_s"] = round(time.time() - t_start, 1)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -308,15 +323,26 @@ def render(res, table) -> str:
                  + f" | {fmt(d['0.03']['vs_clean'])} |")
     L.append("| paper: ours | " + " | ".join(fmt(v) for v in PAPER_NOISE.values()) + " | – |")
     L += ["", "## Ablations (pos/vel)", ""]
-    if "ablation_policies" in res:
-        p = next(iter(res["ablation_policies"].values()))
-        L += [f"Equal budget: all rows trained side by side in one vmapped run (`{p['command']}`), "
-              f"{p['iterations']} iterations each on {p['device']}; this `ours` is "
-              + ("the tracker of the tables above." if res.get("ablation_ours_is_main") else
-                 "that run's, not the tracker of the tables above."), ""]
-    L += ["| variant | 0 | 5 | 10 | 20 | mean |", "|---|---|---|---|---|---|"]
+    runs = res.get("ablation_runs", [])
+    for i, r in enumerate(runs):
+        p = next(iter(r["policies"].values()))
+        first = "the tracker of the tables above" if res.get("ablation_ours_is_main") else "not the tracker above"
+        L += [f"{'Run ' + str(i + 1) + ': e' if len(runs) > 1 else 'E'}qual budget: all rows trained side by side in one "
+              f"vmapped run (`{p['command']}`), {p['iterations']} iterations each on {p['device']}"
+              + (f"; its `ours` is {first}." if i == 0 else ".")]
+    if runs:
+        L += [""]
+    if len(runs) > 1:
+        L += [f"Mean over the {len(runs)} runs; the last columns are each run's mean over speeds.", ""]
+    head = " | ".join(f"run {i + 1}" for i in range(len(runs))) if len(runs) > 1 else ""
+    L += ["| variant | 0 | 5 | 10 | 20 | mean |" + (f" {head} |" if head else ""),
+          "|---|---|---|---|---|---|" + "---|" * (len(runs) if head else 0)]
     for name, d in res["ablation"].items():
-        L.append(f"| {name} | " + " | ".join(f"{d[k]['pos']:.3f}/{d[k]['vel']:.3f}" for k in ("0", "5", "10", "20", "mean")) + " |")
+        row = f"| {name} | " + " | ".join(f"{d[k]['pos']:.3f}/{d[k]['vel']:.3f}" for k in ("0", "5", "10", "20", "mean"))
+        if head:
+            row += " | " + " | ".join(f"{r['table'][name]['mean']['pos']:.3f}/{r['table'][name]['mean']['vel']:.3f}"
+                                      for r in runs)
+        L.append(row + " |")
     f = res["feasibility"]
     L += ["", "## Feasibility (all speeds pooled)", "",
           f"Limits: curvature {f['limits']['max_curvature']:.3f} 1/m, lateral acceleration {f['limits']['max_lat_accel']} m/s², "
