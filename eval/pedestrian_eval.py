@@ -160,7 +160,7 @@ def markdown(result: dict) -> str:
     lines.append(f"| reference clips | — | — | — | — | {fmt(ref['Div'])} | — | {fmt(ref['l-Div'])} |")
     for name, r in result["methods"].items():
         if r is None:
-            lines.append(f"| {name} | not trained | | | | | | |")
+            lines.append(f"| {name} | {result.get('missing', {}).get(name, 'not trained')} | | | | | | |")
             continue
         lines.append(f"| {name} | {fmt(r['E_f'])} | {fmt(r['E_path'])} | {fmt(100 * r['fall_rate'], 1)} % | "
                      f"{fmt(r['FID'], 2)} | {fmt(r['Div'], 2)} | {fmt(r['l-FID'], 2)} | {fmt(r['l-Div'], 2)} |")
@@ -221,6 +221,11 @@ def main(argv=None) -> int:
                   "meta": {k: policy.meta.get(k) for k in ("command", "iteration", "device") if k in policy.meta}})
         result["methods"][name] = r
         print(name, json.dumps({k: v for k, v in r.items() if k not in ("low", "meta")}), flush=True)
+    ours = result["methods"]["ours (PPO + AMP)"]
+    if result["methods"]["AMP, direct PD"] is None and ours["control"] == "direct PD targets":
+        # the policy given as ours is itself of the baseline's form: say so rather than compare it to nothing
+        result["missing"] = {"AMP, direct PD": "the row above: that policy has direct PD actions (the hierarchical "
+                                               "form, ours in the paper's sense, is not trained yet)"}
     result["wall_s"] = time.time() - t0
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(_finite_or_null(result), indent=1, default=str))
