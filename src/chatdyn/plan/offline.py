@@ -301,7 +301,8 @@ assert FROM_SIDE_PATTERNS, "the crossing placement 'from ~ left|right' is missin
 SUPPORTED_SUMMARY = (
     "vehicles (car, taxi, truck, bus, van, motorcycle, bicycle) that are parked, go straight, turn left/right, "
     "make a U-turn, change lanes (left/right), overtake, pull over (or pick up / drop off someone), follow, "
-    "yield to / slow down, speed up or stop; pedestrians (person, man, woman, child, ...) that stand, walk along "
+    "yield to / slow down, speed up, stop, wait in a queue or wait at a junction or crosswalk; pedestrians "
+    "(person, man, woman, child, ...) that stand (also at a corner or crosswalk), walk along "
     "the sidewalk, cross the road, follow/chase someone, push, pat, or walk with an arm around someone's "
     "shoulder, optionally while doing something (waving, talking on the phone, looking around, ...)"
 )
