@@ -115,7 +115,8 @@ CONFIGS = {
     # one GPU
     # select_best on 256 validation plans: across the second half of a CPU run their score and the held-out
     # one correlate at 0.995 and pick the held-out best (at 64 plans the choice was no better than the last)
-    # policy_avg 0.001 per actor update: an average over about 500 iterations
+    # policy_avg 0.001 per actor update: an average over about 500 iterations (session 9's run: smoother than the
+    # live actor, its best no better than the live actor's best; it costs one more validation rollout per chunk)
     "full": TD3Config(num_envs=1024, batch_size=2048, ckpt_buffer=False, eval_every=1, select_best=True, eval_refs=256,
                       policy_avg=0.001),
 }
