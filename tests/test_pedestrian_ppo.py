@@ -199,3 +199,7 @@ def test_expert_sampling_clip_gives_every_clip_the_same_share():
     fast = np.array([("run" in n or "jog" in n) for n in real.names])[real.clip_id[s]]
     assert ppo.expert_window_weights(real, s, "frame")[fast].sum() < 0.05
     assert ppo.expert_window_weights(real, s, "clip")[fast].sum() > 0.3
+    # "mixed": half of each, so the fast share lies between them
+    mixed = ppo.expert_window_weights(real, s, "mixed")
+    assert np.isclose(mixed.sum(), 1.0) and np.isclose(mixed[fast].sum(), 0.5 * (
+        ppo.expert_window_weights(real, s, "frame")[fast].sum() + ppo.expert_window_weights(real, s, "clip")[fast].sum()))

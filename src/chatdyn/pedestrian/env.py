@@ -68,7 +68,8 @@ class EnvConfig:
     # max_deviation) instead of ones ever further away, which it answers by falling.
     max_lead: float = 0.0
     # reference-state initialisation: "frame" = every library frame alike (mostly slow walks), "clip"
-    # = every clip alike (runs as likely as walks; pairs with the trainer's expert_sampling="clip").
+    # = every clip alike (runs as likely as walks; pairs with the trainer's expert_sampling="clip"),
+    # "mixed" = half of each.
     # The executor always starts from "frame" draws of its own start clips.
     init_sampling: str = "frame"
 

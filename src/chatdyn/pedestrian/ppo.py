@@ -99,7 +99,8 @@ class TrainConfig:
     # (the shared library is 65 % long walks at 0.8-0.9 m/s, 2.7 % jog/run frames, so the style
     # reward pulls fast paths down to a walk: E_f 1.2 m on held-out paths of 2-2.5 m/s mean speed at
     # iteration 2548); "clip" = every clip alike, windows uniform within it (the AMP motion library's
-    # default of equal motion weights)
+    # default of equal motion weights; iterations 2549-3044 trained with it halved that lag);
+    # "mixed" = half of each (not trained yet: meant to give slow walks back some of their share)
     expert_sampling: str = "frame"
     checkpoint_every: int = 50
     seed: int = 0

@@ -51,12 +51,13 @@ class MotionLibrary:
         return np.asarray(ok, np.int32)
 
 
-SAMPLING = ("frame", "clip")
+SAMPLING = ("frame", "clip", "mixed")
 
 
 def sampling_weights(clip_of: np.ndarray, mode: str) -> np.ndarray:
     """Probabilities of items (frames or window starts) that belong to clips `clip_of`: "frame" =
-    every item alike, "clip" = every clip alike and items uniform within it (AMP's equal motion weights)."""
+    every item alike, "clip" = every clip alike and items uniform within it (AMP's equal motion weights),
+    "mixed" = half of each (session 9: "clip" halved the lag on fast paths and cost slow walks some style)."""
     if mode not in SAMPLING:
         raise ValueError(f"sampling must be one of {SAMPLING}, not {mode!r}")
     clip_of = np.asarray(clip_of)
@@ -64,7 +65,8 @@ def sampling_weights(clip_of: np.ndarray, mode: str) -> np.ndarray:
         return np.full(len(clip_of), 1.0 / len(clip_of))
     per_clip = np.bincount(clip_of)
     w = 1.0 / per_clip[clip_of]
-    return w / w.sum()
+    w = w / w.sum()
+    return 0.5 * w + 0.5 / len(clip_of) if mode == "mixed" else w
 
 
 def lowest_geom_z(qpos: np.ndarray) -> np.ndarray:
