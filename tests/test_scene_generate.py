@@ -247,11 +247,12 @@ def test_executed_contact_is_reported():
 
 def test_cli_batch_file(tmp_path, capsys):
     f = tmp_path / "instructions.txt"
-    f.write_text(f"# two scenes\n{GOOD[0]}\n\n{BAD}\n")
+    f.write_text(f"# two scenes\n{GOOD[0]} and frobnicates\n\n{BAD}\n")
     out = tmp_path / "out"
     rc = cli.main(["generate", str(f), "--out", str(out), "--duration", str(DURATION), "--no-video", "--no-viewer"])
     text = capsys.readouterr().out
     assert rc == 1 and "1 of 2 scene(s) failed" in text
+    assert "#0: not read (not in the offline vocabulary): 'frobnicates'" in text  # the plan's notes are shown
     assert (out / "scene_000" / "scene.json").exists() and (out / "scene_001" / "error.json").exists()
     assert not (out / "scene_000" / "index.html").exists()
 

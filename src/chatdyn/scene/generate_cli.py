@@ -120,6 +120,25 @@ def summary_table(run, written: list[dict]):
     return table
 
 
+# notes printed once for the whole batch above; every note stays in scene.json and summary.json
+_BATCH_NOTES = ("behaviours and interactions are labels", "pedestrians ")
+MAX_NOTES_SHOWN = 8
+
+
+def _print_notes(console, result) -> None:
+    """What the planner and executors could not do as asked (words not read, starts moved,
+    unresolved contacts, ...), scene by scene, so that no such note goes by unseen."""
+    notes = [(r.index, n) for r in result.results if r.ok for n in r.scene.notes
+             if not any(n.startswith(p) for p in _BATCH_NOTES)]
+    if not notes:
+        return
+    console.print("notes (as in summary.json):")
+    for i, n in notes[:MAX_NOTES_SHOWN]:
+        console.print(f"  #{i}: {n}", markup=False)
+    if len(notes) > MAX_NOTES_SHOWN:
+        console.print(f"  ... and {len(notes) - MAX_NOTES_SHOWN} more in summary.json")
+
+
 def run(args) -> int:
     from rich.console import Console
 
@@ -148,6 +167,7 @@ def run(args) -> int:
     if any(r.ok and r.scene.extra.get("labels") for r in result.results):
         console.print("behaviours and interactions are labels from the plan (shown in the video and viewer), "
                       "not physically executed.")
+    _print_notes(console, result)
     out = Path(args.out)
     ok = [(r, w) for r, w in zip(result.results, written) if r.ok]
     if ok:
