@@ -135,3 +135,32 @@ def test_shift_along_goes_back_through_predecessors(cross):
     back = kp.shift_along(cross, c, -20.0, "vehicle")
     assert back is not None and back.lane != "S_out_0" and back.sign == 1
     assert np.linalg.norm(back.xy - c.xy) > 12.0
+
+
+def test_a_stop_moves_off_junction_lanes_and_crosswalks():
+    g = load_map("procedural:intersection")
+    lane = "N_in_0"  # runs south into the junction; its crosswalk (3 m wide) lies across its last metres
+    (a, b), = kp.crosswalk_bands(g, lane)
+    assert b - a == pytest.approx(3.0, abs=0.05) and b < g.lanes[lane].length
+    on = (a + b) / 2
+    lane2, s2 = kp.clear_stop(g, lane, on, 4.5)
+    assert lane2 == lane and (s2 + 2.25 <= a or s2 - 2.25 >= b) and abs(s2 - on) < 5.0
+    assert kp.clear_stop(g, lane, 20.0, 4.5) == (lane, 20.0)  # nothing in the way: unchanged
+    jl = next(x for x in g.lanes if g.lanes[x].is_intersection)
+    lane3, s3 = kp.clear_stop(g, jl, 1.0, 4.5)
+    assert not g.lanes[lane3].is_intersection
+
+
+def test_a_pick_up_on_the_corner_stops_clear_of_the_crosswalk():
+    from chatdyn.plan.planner import plan_scene
+
+    plan = plan_scene("a taxi pulls over to pick up the woman waving on the corner while a truck turns left",
+                      "procedural:intersection", seed=0)
+    g = load_map("procedural:intersection")
+    taxi, woman = plan.actor("taxi_0"), plan.actor("ped_0")
+    end = taxi.keypoints[-1]
+    assert not g.lanes[end["lane"]].is_intersection
+    s = g.frenet(end["lane"], [end["x"], end["y"]])[0]
+    assert all(s + taxi.length / 2 <= a or s - taxi.length / 2 >= b for a, b in kp.crosswalk_bands(g, end["lane"]))
+    gap = np.hypot(taxi.trajectory.x[-1] - woman.trajectory.x[-1], taxi.trajectory.y[-1] - woman.trajectory.y[-1])
+    assert gap < 6.0

@@ -355,6 +355,11 @@ def resolve(graph: LaneGraph, start: Cursor, keypoints: list[dict], kind: str, f
                         target = cursor_at(graph, m.lane, s, 1, d_actor)
                 else:
                     target = cursor_at(graph, m.lane, s, 1, 0.0)
+                if kp.get("stop") and target.lane is not None:
+                    # a vehicle stopping by someone on a corner: not in the junction, not on a crosswalk
+                    lane_c, s_c = clear_stop(graph, target.lane, target.s, fp.length)
+                    if (lane_c, s_c) != (target.lane, target.s):
+                        target = cursor_at(graph, lane_c, s_c, 1, target.d)
                 new_pts, jump = connect(graph, cur, target.xy, target.heading, kind, target.lane)
                 jumps += jump
                 cur = replace(target, d=0.0) if kp.get("line") != "boundary" else target
@@ -371,6 +376,46 @@ def resolve(graph: LaneGraph, start: Cursor, keypoints: list[dict], kind: str, f
                         "y": round(float(cur.xy[1]), 3), "heading": round(float(cur.heading), 4),
                         "lane": cur.lane})
     return Resolved(pts, records, stop, cur, jumps)
+
+
+def crosswalk_bands(graph: LaneGraph, lane: str) -> list[tuple[float, float]]:
+    """(first, last) station of every crosswalk that crosses `lane`, in lane order."""
+    lo = graph.lanes[lane]
+    bands = []
+    for xid in graph.kind_ids("crosswalk"):
+        cl = np.asarray(graph.lanes[xid].centerline, float)
+        pts = np.concatenate([np.linspace(a, b, 9) for a, b in zip(cl[:-1], cl[1:])])
+        s_c, d_c = min((graph.frenet(lane, q) for q in pts), key=lambda r: abs(r[1]))
+        if abs(d_c) < lo.width / 2 and 0.0 < s_c < lo.length:
+            half = graph.lanes[xid].width / 2
+            bands.append((s_c - half, s_c + half))
+    return sorted(bands)
+
+
+def clear_stop(graph: LaneGraph, lane: str, s: float, length: float, margin: float = 0.5) -> tuple[str, float]:
+    """The nearest (lane, station) to (lane, s) where a stopped vehicle of `length` stands off
+    junction lanes and clear of crosswalks: a junction lane gives way to the end of the lane
+    before it or the start of the lane after it (whichever is nearer), and a crosswalk under the
+    vehicle moves it to just before or just after the crosswalk. Unchanged when nothing fits."""
+    lo = graph.lanes[lane]
+    half = length / 2 + margin
+    if lo.is_intersection:
+        here = np.asarray(graph.to_xy(lane, s)[0])
+        opts = [(p, graph.lanes[p].length - half) for p in lo.predecessors if not graph.lanes[p].is_intersection]
+        opts += [(q, half) for q in lo.successors if not graph.lanes[q].is_intersection]
+        opts = [(x, st) for x, st in opts if 0.0 <= st <= graph.lanes[x].length]
+        if not opts:
+            return lane, s
+        lane, s = min(opts, key=lambda o: float(np.linalg.norm(np.asarray(graph.to_xy(*o)[0]) - here)))
+        lo = graph.lanes[lane]
+    bands = crosswalk_bands(graph, lane)
+    free = lambda st: half - margin <= st <= lo.length - (half - margin) and \
+        all(st + half <= a or st - half >= b for a, b in bands)
+    if free(s):
+        return lane, s
+    cands = [a - half for a, _ in bands] + [b + half for _, b in bands]
+    cands = sorted((c for c in cands if free(c)), key=lambda c: abs(c - s))
+    return (lane, float(cands[0])) if cands else (lane, s)
 
 
 def _off_lane_cursor(graph, xy, heading, kind) -> Cursor:

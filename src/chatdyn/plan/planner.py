@@ -600,15 +600,7 @@ def _stop_lines(g: LaneGraph, lane: str, rel: str) -> list[float]:
     that crosses the lane (at_crosswalk), or at the lane's end into a junction, moved back before
     a crosswalk that lies across its last metres (at_junction)."""
     lo = g.lanes[lane]
-    bands = []  # (first, last) station of each crosswalk across this lane
-    for xid in g.kind_ids("crosswalk"):
-        cl = np.asarray(g.lanes[xid].centerline, float)
-        pts = np.concatenate([np.linspace(a, b, 9) for a, b in zip(cl[:-1], cl[1:])])
-        sd = [g.frenet(lane, q) for q in pts]
-        s_c, d_c = min(sd, key=lambda r: abs(r[1]))
-        if abs(d_c) < lo.width / 2 and 0.0 < s_c < lo.length:
-            half = g.lanes[xid].width / 2
-            bands.append((s_c - half, s_c + half))
+    bands = kp.crosswalk_bands(g, lane)
     if rel == "at_crosswalk":
         return [a for a, _ in bands]
     if kp.junction_distance(g, lane, lo.length) > 0.5:
