@@ -268,3 +268,15 @@ def test_unknown_words_beside_a_known_movement_are_named_in_the_notes():
     # openers, single letters ('T-junction') and the vocabulary's own words raise no such note
     _, notes = oracle_answer("A lorry turns left at the T-junction; meanwhile a woman crosses the street.")
     assert not any(n.startswith("not read") for n in notes)
+
+
+def test_waiting_at_a_place_is_a_start_relation():
+    for text, rel in (("A car waits at the traffic light.", "at_junction"), ("A cyclist waits at the red light.", "at_junction"),
+                      ("A man stands on the corner waving.", "at_junction"), ("A woman waits at the crosswalk.", "at_crosswalk")):
+        ans, notes = oracle_answer(text)
+        (agent,) = ans["agents"]
+        assert (agent["movement"], agent["start"]["relation"], agent["start"]["of"]) == ("static", rel, None), text
+        assert not any(n.startswith("not read") for n in notes), text
+    # a moving agent keeps no place relation: 'turns left at the intersection' still starts anywhere it can turn
+    ans, _ = oracle_answer("A car turns left at the intersection.")
+    assert ans["agents"][0]["start"]["relation"] == "none"

@@ -288,7 +288,7 @@ PLACEMENT_PATTERNS: list[Pattern] = [
                           "on far side", "across from @"]),
     # places a static agent waits at (start relations without another agent)
     *_p("at_junction", ["at|by|near|on|before ~ intersection|junction|crossroad|crossroads|trafficlight|stopline|"
-                        "stopsign|corner"]),
+                        "stopsign|corner|light"]),
     *_p("at_crosswalk", ["at|by|near|before|beside ~ crosswalk"]),
     *_p("lane_left", ["in|on|from|using ~ left lane", "leftmost lane", "inner lane", "fast lane", "overtaking lane"]),
     *_p("lane_right", ["in|on|from|using ~ right lane", "rightmost lane", "outer lane", "slow lane", "kerb lane",
