@@ -65,3 +65,23 @@ def test_what_cannot_be_resolved_is_reported():
     stuck = _car("s", _line(1.0, 0.5, 0.0, 0.0), movable=False)  # overlapping from the start, neither moves
     bodies, log, unresolved = col.resolve([parked, stuck], priority={})
     assert len(unresolved) == 1 and {unresolved[0].a, unresolved[0].b} == {"p", "s"} and log == []
+
+
+def test_retime_prefers_waiting_where_wait_ok_allows():
+    # a car heading east meets a slow crossing at x = 20 and must stop for it; it may not stand still
+    # beyond x = 8 (as a car may not wait inside the junction it yields in)
+    me = _car("me", _line(0.0, 0.0, 0.0, 5.0))
+    other = _car("other", _line(20.0, -10.0, np.pi / 2, 1.5), movable=False)
+
+    def standing_x(traj):
+        still = np.asarray(traj.speed) < 0.3
+        return np.asarray(traj.x)[still]
+
+    plain = col.retime_clear(me, other, [me, other], set())
+    assert plain is not None and col.pair_collision(_car("me", plain), other) is None
+    ok = lambda body, traj: bool(np.all(standing_x(traj) <= 8.0))
+    assert not ok(me, plain)  # the least intrusive fix stands nearer the crossing than allowed
+    pref = col.retime_clear(me, other, [me, other], set(), wait_ok=ok)
+    assert pref is not None and col.pair_collision(_car("me", pref), other) is None and ok(me, pref)
+    # nothing passes wait_ok: the least intrusive fix all the same
+    assert col.retime_clear(me, other, [me, other], set(), wait_ok=lambda b, t: False) is not None

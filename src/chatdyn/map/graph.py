@@ -385,6 +385,19 @@ class LaneGraph:
         )
         return bool(res) if p.ndim == 1 else np.asarray(res)
 
+    def in_area(self, xy, area: str) -> np.ndarray | bool:
+        """Whether point(s) lie inside a junction (area "junction": any intersection lane's area)
+        or on a crosswalk (area "crosswalk")."""
+        areas = self.__dict__.setdefault("_areas", {})
+        if area not in areas:
+            pick = {"junction": lambda lo: lo.is_intersection, "crosswalk": lambda lo: lo.kind == "crosswalk"}[area]
+            polys = [p for lid, p in zip(self.ids, self._polys) if pick(self.lanes[lid])]
+            areas[area] = shapely.union_all(polys) if polys else shapely.Polygon()
+            shapely.prepare(areas[area])
+        p = np.asarray(xy, dtype=np.float64)
+        res = shapely.contains_xy(areas[area], p[..., 0], p[..., 1])
+        return bool(res) if p.ndim == 1 else np.asarray(res)
+
     def points_near(self, xy, kind: str, radius: float = 20.0, step: float = 1.0):
         """Sample points (lane id, xy, heading) on lanes of `kind` ('sidewalk', 'crosswalk', ...)
         within `radius` of xy, nearest first."""

@@ -147,7 +147,7 @@ def slow_blend(traj: Trajectory, t_on: float, t_off: float, beta: float, ramp: f
 # Candidate blends, least intrusive first: (seconds held slow, speed factor).
 HOLDS = (1.0, 2.0, 3.5, 5.0, 8.0, np.inf)
 BETAS = (0.5, 0.25, 0.0)
-LEADS = (0.5, 1.5, 3.0)
+LEADS = (0.5, 1.5, 3.0, 5.0)  # 5 s: time to stop before a junction rather than in it
 
 
 def _options(duration: float):
@@ -162,9 +162,12 @@ def _options(duration: float):
 
 
 def retime_clear(body: Body, other: Body, others: list[Body], exempt: set[frozenset], margin: float = MARGIN,
-                 clear_margin: float | None = None) -> Trajectory | None:
+                 clear_margin: float | None = None, wait_ok=None) -> Trajectory | None:
     """The least intrusive slowed version of `body` that no longer meets `other` (within
-    clear_margin, default margin) and meets no more of `others` than before; None if none works."""
+    clear_margin, default margin) and meets no more of `others` than before; None if none works.
+    `wait_ok(body, traj) -> bool` (optional) says where it may wait: the least intrusive version
+    that passes it is preferred (a car waits before the junction, not in it), else the least
+    intrusive one."""
     cm = margin if clear_margin is None else clear_margin
     first = pair_collision(body, other, cm)
     if first is None:
@@ -174,6 +177,7 @@ def retime_clear(body: Body, other: Body, others: list[Body], exempt: set[frozen
         return None
     before = _count(body.traj, body, others, exempt, margin)
     duration = float(body.traj.t[-1])
+    first_ok = None
     for _, hold, beta, lead in _options(duration):
         t_on = max(t_c - lead, 0.2)
         ramp = min(2.5, t_on)  # brake over up to 2.5 s (about 3-5 m/s^2 from town speed)
@@ -183,8 +187,10 @@ def retime_clear(body: Body, other: Body, others: list[Body], exempt: set[frozen
             continue
         if _count(cand, body, others, exempt, margin) > before:
             continue
-        return cand
-    return None
+        if wait_ok is None or wait_ok(body, cand):
+            return cand
+        first_ok = first_ok if first_ok is not None else cand
+    return first_ok
 
 
 def _count(traj, body, others, exempt, margin) -> int:
@@ -199,9 +205,11 @@ def _count(traj, body, others, exempt, margin) -> int:
 
 
 def resolve(bodies: list[Body], priority: dict[str, float], exempt: set[frozenset] = frozenset(),
-            max_rounds: int | None = None, margin: float = MARGIN) -> tuple[list[Body], list[dict], list[Collision]]:
+            max_rounds: int | None = None, margin: float = MARGIN,
+            wait_ok=None) -> tuple[list[Body], list[dict], list[Collision]]:
     """Re-time actors until no pair collides. `priority`: higher = yields first (planned later,
-    depends on others). Returns (bodies, log of re-timings, unresolved collisions)."""
+    depends on others); `wait_ok` as in retime_clear. Returns (bodies, log of re-timings,
+    unresolved collisions)."""
     bodies = [Body(b.id, b.kind, b.length, b.width, b.traj, b.movable) for b in bodies]
     by_id = {b.id: b for b in bodies}
     log: list[dict] = []
@@ -220,7 +228,7 @@ def resolve(bodies: list[Body], priority: dict[str, float], exempt: set[frozense
             if not who.movable:
                 continue
             other = b if who is a else a
-            new = retime_clear(who, other, bodies, exempt, margin)
+            new = retime_clear(who, other, bodies, exempt, margin, wait_ok=wait_ok)
             if new is not None:
                 who.traj = new
                 log.append({"actor": who.id, "for": other.id, "t": round(c.t_first, 2)})

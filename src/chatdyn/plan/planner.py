@@ -743,6 +743,26 @@ def _behind(g: LaneGraph, target: ActorPlan, length: float, kind: str) -> np.nda
 
 # ------------------------------------------------------------------------------------ one scene
 
+def _waits_off_junction(graph: LaneGraph):
+    """collisions.resolve's wait_ok: a re-timed vehicle does not stand still with its body in a
+    junction (where it blocks the cross traffic it waits for) or on a crosswalk; pedestrians may
+    wait anywhere."""
+    def ok(body, traj) -> bool:
+        if body.kind != "vehicle":
+            return True
+        still = np.asarray(traj.speed) < 0.3
+        still[0] = False  # a start at rest is where the plan put it
+        if not still.any():
+            return True
+        h = np.asarray(traj.heading)[still]
+        fwd = np.stack([np.cos(h), np.sin(h)], -1) * (body.length / 2)
+        centre = np.stack([traj.x[still], traj.y[still]], -1)
+        ends = np.concatenate([centre + fwd, centre, centre - fwd])
+        return not (np.any(graph.in_area(ends, "junction")) or np.any(graph.in_area(ends, "crosswalk")))
+
+    return ok
+
+
 def _resolve_collisions(scene: Scene, plans: list[ActorPlan], schedule: list[list[str]]) -> list[dict]:
     stage_of = {aid: k for k, st in enumerate(schedule) for aid in st}
     pr = {}
@@ -753,7 +773,7 @@ def _resolve_collisions(scene: Scene, plans: list[ActorPlan], schedule: list[lis
         if p.kind == "pedestrian":
             pr[p.id] -= 1.0  # vehicles give way to pedestrians
     bodies = [_body(p) for p in plans]
-    bodies, log, unresolved = collisions.resolve(bodies, pr, scene.exempt)
+    bodies, log, unresolved = collisions.resolve(bodies, pr, scene.exempt, wait_ok=_waits_off_junction(scene.graph))
     by_id = {b.id: b for b in bodies}
     for p in plans:
         p.trajectory = by_id[p.id].traj
