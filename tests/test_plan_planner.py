@@ -162,5 +162,24 @@ def test_waiting_at_a_place_starts_there():
     w = woman.keypoints[0]
     assert w["lane"].startswith("xwalk") or min(np.linalg.norm(np.asarray(x.centerline) - [w["x"], w["y"]], axis=-1).min()
                                                 for x in xw) < 2.0
-    with pytest.raises(PlanError, match="no junction on procedural:straight"):
+    with pytest.raises(PlanError, match="no junction on procedural:straight for a vehicle"):
         plan_scene("A car waits at the junction.", "procedural:straight", seed=0)
+
+
+def test_waiting_at_a_crosswalk_drawn_inside_the_junction():
+    # Argoverse 2 draws its crosswalks over the junction lanes: the bus stops at the end of the lane
+    # before one, its front short of the crosswalk
+    from chatdyn.map import data_dir
+    from chatdyn.plan import keypoints as kp
+
+    path = data_dir() / "maps" / "argoverse2" / "log_map_archive_3bffdcff-c3a7-38b6-a0f2-64196d130958____PIT_city_71109.json"
+    if not path.exists():
+        pytest.skip(f"shared AV2 map not found: {path}")
+    plan = plan_scene("A bus waits at the crosswalk.", str(path), seed=0)
+    g = load_map(str(path))
+    (bus,) = plan.actors
+    start = bus.keypoints[0]
+    lane = g.lanes[start["lane"]]
+    front = g.frenet(start["lane"], [start["x"], start["y"]])[0] + bus.length / 2
+    nxt = [x for x in lane.successors if g.lanes[x].is_intersection and kp.crosswalk_bands(g, x)]
+    assert not lane.is_intersection and nxt and lane.length - 1.5 < front <= lane.length

@@ -146,6 +146,7 @@ class LaneGraph:
 
     def _index(self):
         self.ids = list(self.lanes)
+        self._id_index = {lid: i for i, lid in enumerate(self.ids)}
         self._kind_trees: dict[str, tuple[cKDTree, np.ndarray, list[str]]] = {}
         pts, owner = [], []
         for i, lid in enumerate(self.ids):
@@ -384,6 +385,12 @@ class LaneGraph:
             self._drivable.boundary, p[..., 0], p[..., 1]
         )
         return bool(res) if p.ndim == 1 else np.asarray(res)
+
+    def lanes_touching(self, lane_id: str, kind: str) -> list[str]:
+        """Ids of the lanes of `kind` whose area touches lane `lane_id`'s."""
+        poly = self._polys[self._id_index[lane_id]]
+        return [self.ids[j] for j in self._poly_tree.query(poly, predicate="intersects")
+                if self.lanes[self.ids[j]].kind == kind and self.ids[j] != lane_id]
 
     def in_area(self, xy, area: str) -> np.ndarray | bool:
         """Whether point(s) lie inside a junction (area "junction": any intersection lane's area)

@@ -379,10 +379,18 @@ def resolve(graph: LaneGraph, start: Cursor, keypoints: list[dict], kind: str, f
 
 
 def crosswalk_bands(graph: LaneGraph, lane: str) -> list[tuple[float, float]]:
-    """(first, last) station of every crosswalk that crosses `lane`, in lane order."""
+    """(first, last) station of every crosswalk that crosses `lane`, in lane order (cached per
+    graph; only crosswalks whose area touches the lane's are projected)."""
+    cache = graph.__dict__.setdefault("_crosswalk_bands", {})
+    if lane not in cache:
+        cache[lane] = _crosswalk_bands(graph, lane)
+    return cache[lane]
+
+
+def _crosswalk_bands(graph: LaneGraph, lane: str) -> list[tuple[float, float]]:
     lo = graph.lanes[lane]
     bands = []
-    for xid in graph.kind_ids("crosswalk"):
+    for xid in graph.lanes_touching(lane, "crosswalk"):
         cl = np.asarray(graph.lanes[xid].centerline, float)
         pts = np.concatenate([np.linspace(a, b, 9) for a, b in zip(cl[:-1], cl[1:])])
         s_c, d_c = min((graph.frenet(lane, q) for q in pts), key=lambda r: abs(r[1]))

@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .. import geometry as geo
 from ..errors import ChatDynError, LLMError, PlanError
@@ -563,9 +564,11 @@ def _place_starts(scene: Scene, kind: str, fp, rel: str) -> list[tuple[float, kp
     g = scene.graph
     xwalks = [np.asarray(e[1]) for e in kp.crosswalk_ends(g)]
     junctions = [np.asarray(g.lanes[lid].centerline) for lid in g.lanes if g.lanes[lid].is_intersection]
+    marks = np.array(xwalks) if xwalks else (np.concatenate(junctions) if junctions else np.zeros((0, 2)))
+    tree = cKDTree(marks) if len(marks) else None
 
-    def near(p, pts) -> float:
-        return min((float(np.min(np.linalg.norm(np.atleast_2d(q) - p, axis=-1))) for q in pts), default=math.inf)
+    def near(p) -> float:  # to the nearest crosswalk end, else junction centreline point
+        return float(tree.query(p)[0]) if tree is not None else math.inf
 
     out = []
     if kind == "vehicle":
@@ -586,23 +589,28 @@ def _place_starts(scene: Scene, kind: str, fp, rel: str) -> list[tuple[float, kp
             if c.at_crosswalk:
                 score = 0.0
             else:
-                score = 2.0 + (near(c.xy, xwalks) if xwalks else near(c.xy, junctions))
+                score = 2.0 + near(c.xy)
             score += 0.02 * float(np.linalg.norm(c.xy - scene.focus)) + float(scene.rng.uniform(0, 1.5))
             out.append((score, c))
     if not out:
-        what = {"at_junction": "no lane ends at a junction", "at_crosswalk": "no crosswalk crosses a lane"}[rel]
-        raise PlanError(f"no {rel[3:]} on {g.source} to wait at ({what if kind == 'vehicle' else 'no sidewalk'})")
+        if kind == "vehicle":
+            what = {"at_junction": "no lane ends at a junction", "at_crosswalk": "no crosswalk crosses a lane"}[rel]
+            raise PlanError(f"no {rel[3:]} on {g.source} for a vehicle to wait at ({what})")
+        raise PlanError(f"no sidewalk or crosswalk on {g.source} for a pedestrian to wait on")
     return out
 
 
 def _stop_lines(g: LaneGraph, lane: str, rel: str) -> list[float]:
     """Stations on a driving lane where a waiting vehicle's front stops: before each crosswalk
-    that crosses the lane (at_crosswalk), or at the lane's end into a junction, moved back before
-    a crosswalk that lies across its last metres (at_junction)."""
+    that crosses the lane or the first metres of the junction lanes after it (at_crosswalk; maps
+    such as Argoverse 2 draw crosswalks inside the junction), or at the lane's end into a junction,
+    moved back before a crosswalk that lies across its last metres (at_junction)."""
     lo = g.lanes[lane]
     bands = kp.crosswalk_bands(g, lane)
     if rel == "at_crosswalk":
-        return [a for a, _ in bands]
+        ahead = [lo.length + min(a, 0.0) for nxt in lo.successors if g.lanes[nxt].is_intersection
+                 for a, _ in kp.crosswalk_bands(g, nxt) if a < 6.0]
+        return [a for a, _ in bands] + ahead[:1]
     if kp.junction_distance(g, lane, lo.length) > 0.5:
         return []  # it does not end at a junction
     stop = lo.length
