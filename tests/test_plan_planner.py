@@ -183,3 +183,15 @@ def test_waiting_at_a_crosswalk_drawn_inside_the_junction():
     front = g.frenet(start["lane"], [start["x"], start["y"]])[0] + bus.length / 2
     nxt = [x for x in lane.successors if g.lanes[x].is_intersection and kp.crosswalk_bands(g, x)]
     assert not lane.is_intersection and nxt and lane.length - 1.5 < front <= lane.length
+
+
+def test_a_standing_pedestrian_on_a_map_without_sidewalks_waits_at_a_crossing():
+    from chatdyn.map import data_dir
+
+    path = data_dir() / "maps" / "argoverse2" / "log_map_archive_3bffdcff-c3a7-38b6-a0f2-64196d130958____PIT_city_71109.json"
+    if not path.exists():
+        pytest.skip(f"shared AV2 map not found: {path}")
+    g = load_map(str(path))
+    assert not g.kind_ids("sidewalk") and g.kind_ids("crosswalk")
+    (man,) = plan_scene("A man stands.", str(path), seed=0).actors  # was: 'no free place'
+    assert g.lanes[man.keypoints[0]["lane"]].kind == "crosswalk"

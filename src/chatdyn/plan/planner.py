@@ -657,9 +657,11 @@ def _place_static(scene: Scene, agent: dict, fp, dep_plan):
             cands.append((s, c))
     else:
         xwalk_ends = kp.crosswalk_ends(g)
-        for c in kp.pedestrian_candidates(g):
-            if c.at_crosswalk:
-                continue
+        pool = kp.pedestrian_candidates(g)
+        on_sidewalk = any(not c.at_crosswalk for c in pool)
+        for c in pool:
+            if c.at_crosswalk and on_sidewalk:
+                continue  # a crossing's kerb only where the map has no sidewalks (Argoverse 2)
             s = 0.02 * float(np.linalg.norm(c.xy - scene.focus)) + (1.0 if g.lanes[c.lane].length < 10.0 else 0.0)
             if xwalk_ends and min(float(np.linalg.norm(c.xy - e[1])) for e in xwalk_ends) < 5.0:
                 s += 3.0  # not on a crossing's landing, where a car would stop on the crossing
