@@ -1,6 +1,5 @@
 """Pedestrian MJX env: model facts, path generator, velocities, and one shared compiled reset/step."""
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp

@@ -12,6 +12,7 @@ from chatdyn.cli import main
 from chatdyn.errors import PlanError
 from chatdyn.map import load_map
 from chatdyn.plan import collisions
+from chatdyn.plan import keypoints as kp
 from chatdyn.plan.offline import oracle_answer
 from chatdyn.plan.planner import PlanFailure, plan_scene, plan_scenes
 from chatdyn.schema import ScenePlan, load_plan
@@ -170,7 +171,6 @@ def test_waiting_at_a_crosswalk_drawn_inside_the_junction():
     # Argoverse 2 draws its crosswalks over the junction lanes: the bus stops at the end of the lane
     # before one, its front short of the crosswalk
     from chatdyn.map import data_dir
-    from chatdyn.plan import keypoints as kp
 
     path = data_dir() / "maps" / "argoverse2" / "log_map_archive_3bffdcff-c3a7-38b6-a0f2-64196d130958____PIT_city_71109.json"
     if not path.exists():
@@ -195,3 +195,16 @@ def test_a_standing_pedestrian_on_a_map_without_sidewalks_waits_at_a_crossing():
     assert not g.kind_ids("sidewalk") and g.kind_ids("crosswalk")
     (man,) = plan_scene("A man stands.", str(path), seed=0).actors  # was: 'no free place'
     assert g.lanes[man.keypoints[0]["lane"]].kind == "crosswalk"
+
+
+def test_waiting_at_the_light_then_turning_starts_at_the_stop_line_at_rest():
+    g = load_map("procedural:intersection")
+    plan = plan_scene("A car waits at the traffic light and then turns left.", "procedural:intersection", seed=0)
+    (car,) = plan.actors
+    start = car.keypoints[0]
+    lane = g.lanes[start["lane"]]
+    assert any(g.lanes[x].is_intersection for x in lane.successors)
+    front = g.frenet(start["lane"], [start["x"], start["y"]])[0] + car.length / 2
+    (a, _), = kp.crosswalk_bands(g, start["lane"])
+    assert 0.0 < a - front < 1.5  # at the stop line, before the crosswalk
+    assert float(car.trajectory.speed[0]) == 0.0 and float(car.trajectory.speed.max()) > 5.0  # then it goes

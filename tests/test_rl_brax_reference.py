@@ -1,6 +1,5 @@
 """Our RL pieces against Brax's (the well-kept reference implementations) where both apply."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from brax.training.acme import running_statistics, specs

@@ -6,7 +6,7 @@ an executed actor is the same `ActorPlan` with `frames` filled in.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +41,7 @@ class Trajectory:
             setattr(self, k, np.asarray(getattr(self, k), dtype=np.float64).reshape(-1))
         n = len(self.t)
         if any(len(getattr(self, k)) != n for k in TRAJ_KEYS):
-            raise ChatDynError(f"trajectory arrays differ in length: " + ", ".join(f"{k}={len(getattr(self, k))}" for k in TRAJ_KEYS))
+            raise ChatDynError("trajectory arrays differ in length: " + ", ".join(f"{k}={len(getattr(self, k))}" for k in TRAJ_KEYS))
         if not all(np.all(np.isfinite(getattr(self, k))) for k in TRAJ_KEYS):
             raise ChatDynError("trajectory contains NaN or infinite values")
 

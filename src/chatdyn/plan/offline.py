@@ -37,7 +37,7 @@ VEHICLE_NOUNS = {
     "motorcycle": "motorcycle", "motorbike": "motorcycle", "scooter": "motorcycle", "moped": "motorcycle",
     "motorcyclist": "motorcycle", "biker": "motorcycle", "driver": "car", "motorist": "car", "tractor": "truck", "firetruck": "truck", "limo": "car",
     "roadster": "car", "wagon": "car", "estate": "car", "hearse": "car", "campervan": "van", "rv": "van",
-    "lorry": "truck", "dumptruck": "truck", "trolleybus": "bus", "microbus": "bus", "moto": "motorcycle",
+    "dumptruck": "truck", "trolleybus": "bus", "microbus": "bus", "moto": "motorcycle",
     "bicycle": "bicycle", "bike": "bicycle", "cyclist": "bicycle",
 }
 PEDESTRIAN_NOUNS = {
@@ -1471,7 +1471,10 @@ def draft_to_oracle(scene: SceneDraft, instruction: str) -> dict:
             of = others[0] if others else None
             if of is None:
                 rel = "none"
-        if rel == "none" and movement == "static" and ag.place:  # "a car waits at the junction"
+        # "a car waits at the junction" (static), "... waits at the traffic light, then turns left" (a
+        # wait before the movement: it starts there, at rest)
+        waits_first = bool(ag.steps) and ag.steps[0][0] == "static" and movement != "static"
+        if rel == "none" and ag.place and (movement == "static" or waits_first):
             rel = ag.place
         if rel == "behind" and of is not None:  # "two cars follow a bus": in line, not on one spot
             chained = behind_last.get(of)

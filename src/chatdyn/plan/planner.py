@@ -117,6 +117,8 @@ def realise(scene: Scene, agent: dict, answer: dict) -> ActorPlan:
     v0 = float(agent["speed"])
     v_target = v0 * SPEED_FACTOR.get(int(answer["speed_change"]), 1.0)
     static = agent["movement"] == "static" or not kps or (v0 <= 0 and v_target <= 0)
+    if not static and _rel(agent)[0] in agents.PLACE_RELATIONS:
+        v0 = 0.0  # it waits at the place first: from rest there, up to its speed
     yielding = agent["movement"] == "yield" and dep_plan is not None and dep_kind == "trajectory"
     if yielding:
         # Approach at the planned speed and let the yield re-timing slow it where the other one is;
@@ -282,6 +284,14 @@ def _candidates(scene: Scene, agent: dict, answer: dict, fp, dep_plan) -> list[t
               if kp.lane_supports(g, c, kps, kind, scene.lane_cache)]
     if direct:
         return [(0.0 + 0.5 * i, c) for i, c in enumerate(direct)]
+    if rel in agents.PLACE_RELATIONS:  # waits at the junction / crosswalk, then moves
+        there = [(s0, c) for s0, c in _place_starts(scene, kind, fp, rel) if kp.lane_supports(g, c, kps, kind,
+                                                                                                  scene.lane_cache)]
+        if there:
+            return sorted(there, key=lambda r: r[0])
+        note = f"{agent['id']}: no start {rel.replace('_', ' ')} suits its movement; it starts where the movement can"
+        if note not in scene.notes:
+            scene.notes.append(note)
     _note_relation_fallback(scene, agent, rel, ref)
     pool = kp.vehicle_candidates(g) if kind == "vehicle" else kp.pedestrian_candidates(g)
     out = []

@@ -17,7 +17,6 @@ second, with a note saying so; the tracker would leave such a path rather than l
 from __future__ import annotations
 
 import copy
-import json
 from functools import lru_cache, partial
 from pathlib import Path
 
