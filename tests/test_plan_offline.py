@@ -280,3 +280,17 @@ def test_waiting_at_a_place_is_a_start_relation():
     # a moving agent keeps no place relation: 'turns left at the intersection' still starts anywhere it can turn
     ans, _ = oracle_answer("A car turns left at the intersection.")
     assert ans["agents"][0]["start"]["relation"] == "none"
+
+
+def test_a_drop_off_is_a_stop_beside_the_passenger_and_says_what_is_not_simulated():
+    for text in ("A taxi drops off a woman.", "A man gets out of the taxi."):
+        ans, notes = oracle_answer(text)
+        veh = next(a for a in ans["agents"] if a["type"] == "vehicle")
+        ped = next(a for a in ans["agents"] if a["type"] == "pedestrian")
+        assert veh["movement"] == "pull_over" and f"Let {ped['id']} out at the kerb." in veh["guide"], text
+        assert any("drops off" in n and "not simulated" in n for n in notes), text
+    ans, notes = oracle_answer("A taxi picks up a woman.")
+    assert "Pick up ped_0 at the kerb." in ans["agents"][0]["guide"] and not any("drops off" in n for n in notes)
+    # a place compound the plan does not use is named as written
+    _, notes = oracle_answer("A bus stops at the bus stop.")
+    assert "not read (not in the offline vocabulary): 'bus stop'" in notes

@@ -191,6 +191,8 @@ PATTERNS: list[Pattern] = [
     *_p("by:push", ["is|are|get ?being push|shove|nudge by @", "push|shove|nudge by @"], "pedestrian"),
     *_p("by:pat", ["is|are|get ?being pat|tap by @", "pat|tap by @"], "pedestrian"),
     *_p("by:pick_up", ["is|are|get ?being pick up by @", "pick up by @"], "pedestrian"),
+    *_p("by:drop_off", ["is|are|get ?being drop off by @", "drop off by @", "get|gets|climb out of @",
+                        "get|gets|step|steps off @"], "pedestrian"),
     # --- interactions between pedestrians
     *_p("arm_around_shoulder", ["arm around @ shoulder", "arm around @", "arm in arm ?with @", "arm in arm",
                                  "arms around each other", "arm around each other", "arm over @ shoulder",
@@ -215,7 +217,8 @@ PATTERNS: list[Pattern] = [
     # no side named (after the sided patterns, which take their words first): whichever lane the road has
     *_p("lane_change", ["change|switch|swap lane|lanes", "lane change"], "vehicle"),
     *_p("pick_up", ["pick|picks @ up", "pick up @", "collect @", "give @ ride|lift", "stop|pull ~ for @ to get in",
-                    "let @ get|climb in", "pick up", "drop @ off", "drop off @", "drop off"], "vehicle"),
+                    "let @ get|climb in", "pick up"], "vehicle"),
+    *_p("drop_off", ["drop @ off", "drop off @", "let @ out|off", "drop off"], "vehicle"),
     *_p("static", ["is|are|be|stand|sit|remain|stay|wait|was park", "is|are|be parked", "is|are|was|be stop|halt"],
        "vehicle"),
     *_p("pull_over", ["pull|pulls over", "pull up ~ kerb|curb|side|roadside|sidewalk|shoulder",
@@ -273,6 +276,8 @@ PLACEMENT_PATTERNS: list[Pattern] = [
     *_p("by:push", ["is|are|get ?being push|shove|nudge by @", "push|shove|nudge by @"], "pedestrian"),
     *_p("by:pat", ["is|are|get ?being pat|tap by @", "pat|tap by @"], "pedestrian"),
     *_p("by:pick_up", ["is|are|get ?being pick up by @", "pick up by @"], "pedestrian"),
+    *_p("by:drop_off", ["is|are|get ?being drop off by @", "drop off by @", "get|gets|climb out of @",
+                        "get|gets|step|steps off @"], "pedestrian"),
     *_p("oncoming", ["oncoming", "from ~ opposite direction", "in ~ opposite direction", "other way", "opposite way",
                      "toward|towards @", "come|drive|head toward|towards", "from other side", "facing @"]),
     *_p("crossing", ["from ~ left|right", "from ~ sidestreet|side", "cross traffic", "perpendicular", "cross @ path",
@@ -307,6 +312,10 @@ SUPPORTED_SUMMARY = (
     "shoulder, optionally while doing something (waving, talking on the phone, looking around, ...)"
 )
 
+
+_COMPOUND_PHRASE = {}
+for _phrase, _token in PLACE_COMPOUNDS:
+    _COMPOUND_PHRASE.setdefault(_token, _phrase)
 
 # words a clause may open with before its subject ("meanwhile, a taxi ...")
 CLAUSE_OPENERS = frozenset({"there", "is", "are", "also", "then", "now", "suddenly", "first", "next", "meanwhile",
@@ -891,8 +900,9 @@ class Understanding:
                 continue  # single letters: 'T' of 'T-junction'; openers only order the clauses
             if t.lemma in KNOWN_WORDS or t.surface in KNOWN_FORMS or t.surface in STOPWORDS or t.lemma in STOPWORDS:
                 continue
-            if t.surface not in unread:
-                unread.append(t.surface)
+            shown = _COMPOUND_PHRASE.get(t.surface, t.surface)  # 'bus stop', not its token 'busstop'
+            if shown not in unread:
+                unread.append(shown)
         if unread:
             self.scene.notes.append("not read (not in the offline vocabulary): " + ", ".join(f"'{w}'" for w in unread))
 
@@ -1197,8 +1207,8 @@ class Understanding:
             if target is None:
                 raise PlanError(f"cannot tell who acts in clause '{clause}'")
             actor = sc.get(target)
-            if intent == "by:pick_up":
-                self._add_step(actor, "pick_up", ag.id, clause)
+            if intent in ("by:pick_up", "by:drop_off"):
+                self._add_step(actor, intent[3:], ag.id, clause)
             else:
                 self._add_step(actor, intent[3:], ag.id, clause)
             return
@@ -1233,11 +1243,15 @@ class Understanding:
             ag.speed_change = -1
             ag.steps.append(("slow_down", None, {}))
             return
-        if intent == "pick_up":
+        if intent in ("pick_up", "drop_off"):
             if target is None:
-                raise PlanError(f"cannot tell whom {ag.name} picks up in clause '{clause}'")
-            ag.steps.append(("pull_over", target, {"pick_up": True}))
+                verb = "picks up" if intent == "pick_up" else "drops off"
+                raise PlanError(f"cannot tell whom {ag.name} {verb} in clause '{clause}'")
+            ag.steps.append(("pull_over", target, {intent: True}))
             sc.get(target).implied.append(("static", None))
+            if intent == "drop_off":  # the stop is planned; the getting out is not
+                sc.notes.append(f"{ag.id} drops off {target}: planned as a stop at the kerb beside {target}, who stands "
+                                f"there from the start (getting out of the vehicle is not simulated)")
             return
         if intent in ("overtake", "follow") and target is None and ag.start_relation == "behind" and ag.start_of:
             target = ag.start_of  # "the car behind it overtakes": the one it starts behind
@@ -1594,7 +1608,7 @@ def _guide(ag: AgentDraft, steps, movement: str, speed: float) -> str:
         elif intent == "yield":
             seq.append(f"Yield to {target}.")
         elif intent == "pull_over" and target:
-            seq.append(f"Pick up {target} at the kerb.")
+            seq.append(f"Let {target} out at the kerb." if extra.get("drop_off") else f"Pick up {target} at the kerb.")
         elif intent == "push":
             seq.append(f"Push {target}.")
         elif intent == "pat":
