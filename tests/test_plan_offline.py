@@ -291,6 +291,7 @@ def test_a_drop_off_is_a_stop_beside_the_passenger_and_says_what_is_not_simulate
         assert any("drops off" in n and "not simulated" in n for n in notes), text
     ans, notes = oracle_answer("A taxi picks up a woman.")
     assert "Pick up ped_0 at the kerb." in ans["agents"][0]["guide"] and not any("drops off" in n for n in notes)
+    assert any("picks up ped_0" in n and "getting in is not simulated" in n for n in notes)
     # a place compound the plan does not use is named as written
     _, notes = oracle_answer("A bus stops at the bus stop.")
     assert "not read (not in the offline vocabulary): 'bus stop'" in notes

@@ -1249,9 +1249,7 @@ class Understanding:
                 raise PlanError(f"cannot tell whom {ag.name} {verb} in clause '{clause}'")
             ag.steps.append(("pull_over", target, {intent: True}))
             sc.get(target).implied.append(("static", None))
-            if intent == "drop_off":  # the stop is planned; the getting out is not
-                sc.notes.append(f"{ag.id} drops off {target}: planned as a stop at the kerb beside {target}, who stands "
-                                f"there from the start (getting out of the vehicle is not simulated)")
+            sc.notes.append(_boarding_note(ag.id, target, intent))
             return
         if intent in ("overtake", "follow") and target is None and ag.start_relation == "behind" and ag.start_of:
             target = ag.start_of  # "the car behind it overtakes": the one it starts behind
@@ -1512,6 +1510,15 @@ def draft_to_oracle(scene: SceneDraft, instruction: str) -> dict:
 SYMMETRIC_RELATIONS = ("oncoming", "crossing", "beside", "near", "opposite_side")
 
 
+def _boarding_note(vehicle: str, passenger: str, intent: str) -> str:
+    """What a pick-up or drop-off plans (the stop) and what it does not (getting in or out)."""
+    if intent == "drop_off":
+        return (f"{vehicle} drops off {passenger}: planned as a stop at the kerb beside {passenger}, who stands there "
+                f"from the start (getting out of the vehicle is not simulated)")
+    return (f"{vehicle} picks up {passenger}: planned as a stop at the kerb beside {passenger}, who waits there "
+            f"(getting in is not simulated)")
+
+
 def _untangle(scene: SceneDraft) -> None:
     """An agent placed relative to one that depends on it would make a cycle: move the (symmetric)
     placement to the dependent agent. A pull-over next to a pedestrian is a pick-up of them."""
@@ -1522,6 +1529,7 @@ def _untangle(scene: SceneDraft) -> None:
             if tgt.type == "pedestrian":
                 ag.steps = [(("pull_over", tgt.id, {"pick_up": True}) if s[0] == "pull_over" else s) for s in ag.steps]
                 ag.start_relation, ag.start_of = "none", None
+                scene.notes.append(_boarding_note(ag.id, tgt.id, "pick_up"))
                 if not tgt.steps:
                     tgt.implied.append(("static", None))
     for ag in scene.agents:
