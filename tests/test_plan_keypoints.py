@@ -140,7 +140,7 @@ def test_shift_along_goes_back_through_predecessors(cross):
 def test_a_stop_moves_off_junction_lanes_and_crosswalks():
     g = load_map("procedural:intersection")
     lane = "N_in_0"  # runs south into the junction; its crosswalk (3 m wide) lies across its last metres
-    (a, b), = kp.crosswalk_bands(g, lane)
+    (a, b), = g.crosswalk_bands(lane)
     assert b - a == pytest.approx(3.0, abs=0.05) and b < g.lanes[lane].length
     on = (a + b) / 2
     lane2, s2 = kp.clear_stop(g, lane, on, 4.5)
@@ -161,6 +161,6 @@ def test_a_pick_up_on_the_corner_stops_clear_of_the_crosswalk():
     end = taxi.keypoints[-1]
     assert not g.lanes[end["lane"]].is_intersection
     s = g.frenet(end["lane"], [end["x"], end["y"]])[0]
-    assert all(s + taxi.length / 2 <= a or s - taxi.length / 2 >= b for a, b in kp.crosswalk_bands(g, end["lane"]))
+    assert all(s + taxi.length / 2 <= a or s - taxi.length / 2 >= b for a, b in g.crosswalk_bands(end["lane"]))
     gap = np.hypot(taxi.trajectory.x[-1] - woman.trajectory.x[-1], taxi.trajectory.y[-1] - woman.trajectory.y[-1])
     assert gap < 6.0

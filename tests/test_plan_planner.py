@@ -10,14 +10,14 @@ import pytest
 
 from chatdyn.cli import main
 from chatdyn.errors import PlanError
-from chatdyn.map import load_map
+from chatdyn.map import data_dir, load_map
 from chatdyn.plan import collisions
-from chatdyn.plan import keypoints as kp
 from chatdyn.plan.offline import oracle_answer
 from chatdyn.plan.planner import PlanFailure, plan_scene, plan_scenes
 from chatdyn.schema import ScenePlan, load_plan
 
 MAP = "procedural:intersection"
+AV2_PIT = data_dir() / "maps" / "argoverse2" / "log_map_archive_3bffdcff-c3a7-38b6-a0f2-64196d130958____PIT_city_71109.json"  # no sidewalks; crosswalks over the junction
 BATCH = [
     "A car turns left at the intersection while a pedestrian crosses the road.",
     "A taxi overtakes a slow truck.",
@@ -167,33 +167,25 @@ def test_waiting_at_a_place_starts_there():
         plan_scene("A car waits at the junction.", "procedural:straight", seed=0)
 
 
+@pytest.mark.skipif(not AV2_PIT.exists(), reason=f"shared AV2 map not found: {AV2_PIT}")
 def test_waiting_at_a_crosswalk_drawn_inside_the_junction():
     # Argoverse 2 draws its crosswalks over the junction lanes: the bus stops at the end of the lane
     # before one, its front short of the crosswalk
-    from chatdyn.map import data_dir
-
-    path = data_dir() / "maps" / "argoverse2" / "log_map_archive_3bffdcff-c3a7-38b6-a0f2-64196d130958____PIT_city_71109.json"
-    if not path.exists():
-        pytest.skip(f"shared AV2 map not found: {path}")
-    plan = plan_scene("A bus waits at the crosswalk.", str(path), seed=0)
-    g = load_map(str(path))
+    plan = plan_scene("A bus waits at the crosswalk.", str(AV2_PIT), seed=0)
+    g = load_map(str(AV2_PIT))
     (bus,) = plan.actors
     start = bus.keypoints[0]
     lane = g.lanes[start["lane"]]
     front = g.frenet(start["lane"], [start["x"], start["y"]])[0] + bus.length / 2
-    nxt = [x for x in lane.successors if g.lanes[x].is_intersection and kp.crosswalk_bands(g, x)]
+    nxt = [x for x in lane.successors if g.lanes[x].is_intersection and g.crosswalk_bands(x)]
     assert not lane.is_intersection and nxt and lane.length - 1.5 < front <= lane.length
 
 
+@pytest.mark.skipif(not AV2_PIT.exists(), reason=f"shared AV2 map not found: {AV2_PIT}")
 def test_a_standing_pedestrian_on_a_map_without_sidewalks_waits_at_a_crossing():
-    from chatdyn.map import data_dir
-
-    path = data_dir() / "maps" / "argoverse2" / "log_map_archive_3bffdcff-c3a7-38b6-a0f2-64196d130958____PIT_city_71109.json"
-    if not path.exists():
-        pytest.skip(f"shared AV2 map not found: {path}")
-    g = load_map(str(path))
+    g = load_map(str(AV2_PIT))
     assert not g.kind_ids("sidewalk") and g.kind_ids("crosswalk")
-    (man,) = plan_scene("A man stands.", str(path), seed=0).actors  # was: 'no free place'
+    (man,) = plan_scene("A man stands.", str(AV2_PIT), seed=0).actors  # was: 'no free place'
     assert g.lanes[man.keypoints[0]["lane"]].kind == "crosswalk"
 
 
@@ -205,6 +197,6 @@ def test_waiting_at_the_light_then_turning_starts_at_the_stop_line_at_rest():
     lane = g.lanes[start["lane"]]
     assert any(g.lanes[x].is_intersection for x in lane.successors)
     front = g.frenet(start["lane"], [start["x"], start["y"]])[0] + car.length / 2
-    (a, _), = kp.crosswalk_bands(g, start["lane"])
+    (a, _), = g.crosswalk_bands(start["lane"])
     assert 0.0 < a - front < 1.5  # at the stop line, before the crosswalk
     assert float(car.trajectory.speed[0]) == 0.0 and float(car.trajectory.speed.max()) > 5.0  # then it goes

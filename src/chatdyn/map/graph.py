@@ -147,6 +147,8 @@ class LaneGraph:
     def _index(self):
         self.ids = list(self.lanes)
         self._id_index = {lid: i for i, lid in enumerate(self.ids)}
+        self._areas: dict[str, object] = {}  # in_area's unions, built on first use
+        self._crosswalk_bands: dict[str, list[tuple[float, float]]] = {}
         self._kind_trees: dict[str, tuple[cKDTree, np.ndarray, list[str]]] = {}
         pts, owner = [], []
         for i, lid in enumerate(self.ids):
@@ -395,15 +397,30 @@ class LaneGraph:
     def in_area(self, xy, area: str) -> np.ndarray | bool:
         """Whether point(s) lie inside a junction (area "junction": any intersection lane's area)
         or on a crosswalk (area "crosswalk")."""
-        areas = self.__dict__.setdefault("_areas", {})
-        if area not in areas:
+        if area not in self._areas:
             pick = {"junction": lambda lo: lo.is_intersection, "crosswalk": lambda lo: lo.kind == "crosswalk"}[area]
             polys = [p for lid, p in zip(self.ids, self._polys) if pick(self.lanes[lid])]
-            areas[area] = shapely.union_all(polys) if polys else shapely.Polygon()
-            shapely.prepare(areas[area])
+            self._areas[area] = shapely.union_all(polys) if polys else shapely.Polygon()
+            shapely.prepare(self._areas[area])
         p = np.asarray(xy, dtype=np.float64)
-        res = shapely.contains_xy(areas[area], p[..., 0], p[..., 1])
+        res = shapely.contains_xy(self._areas[area], p[..., 0], p[..., 1])
         return bool(res) if p.ndim == 1 else np.asarray(res)
+
+    def crosswalk_bands(self, lane_id: str) -> list[tuple[float, float]]:
+        """(first, last) station of every crosswalk that crosses lane `lane_id`, in lane order
+        (cached; only crosswalks whose area touches the lane's are projected)."""
+        if lane_id not in self._crosswalk_bands:
+            lo = self.lanes[lane_id]
+            bands = []
+            for xid in self.lanes_touching(lane_id, "crosswalk"):
+                cl = np.asarray(self.lanes[xid].centerline, float)
+                pts = np.concatenate([np.linspace(a, b, 9) for a, b in zip(cl[:-1], cl[1:])])
+                s_c, d_c = min((self.frenet(lane_id, q) for q in pts), key=lambda r: abs(r[1]))
+                if abs(d_c) < lo.width / 2 and 0.0 < s_c < lo.length:
+                    half = self.lanes[xid].width / 2
+                    bands.append((s_c - half, s_c + half))
+            self._crosswalk_bands[lane_id] = sorted(bands)
+        return self._crosswalk_bands[lane_id]
 
     def points_near(self, xy, kind: str, radius: float = 20.0, step: float = 1.0):
         """Sample points (lane id, xy, heading) on lanes of `kind` ('sidewalk', 'crosswalk', ...)

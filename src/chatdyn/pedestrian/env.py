@@ -27,7 +27,7 @@ from mujoco import mjx
 
 from chatdyn.pedestrian import features as Fe
 from chatdyn.pedestrian import humanoid as H
-from chatdyn.pedestrian.motion.library import MotionLibrary
+from chatdyn.pedestrian.motion.library import MotionLibrary, sampling_weights
 
 
 @dataclass(frozen=True)
@@ -173,8 +173,6 @@ class PedestrianEnv:
         self._ref_qpos = jnp.asarray(library.qpos)
         self._ref_qvel = jnp.asarray(library.qvel)
         self._ref_frames = library.num_frames
-        from chatdyn.pedestrian.motion.library import sampling_weights
-
         try:
             self._init_p = jnp.asarray(sampling_weights(library.clip_id, config.init_sampling), jnp.float32)
         except ValueError as e:

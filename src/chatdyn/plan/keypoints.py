@@ -378,28 +378,6 @@ def resolve(graph: LaneGraph, start: Cursor, keypoints: list[dict], kind: str, f
     return Resolved(pts, records, stop, cur, jumps)
 
 
-def crosswalk_bands(graph: LaneGraph, lane: str) -> list[tuple[float, float]]:
-    """(first, last) station of every crosswalk that crosses `lane`, in lane order (cached per
-    graph; only crosswalks whose area touches the lane's are projected)."""
-    cache = graph.__dict__.setdefault("_crosswalk_bands", {})
-    if lane not in cache:
-        cache[lane] = _crosswalk_bands(graph, lane)
-    return cache[lane]
-
-
-def _crosswalk_bands(graph: LaneGraph, lane: str) -> list[tuple[float, float]]:
-    lo = graph.lanes[lane]
-    bands = []
-    for xid in graph.lanes_touching(lane, "crosswalk"):
-        cl = np.asarray(graph.lanes[xid].centerline, float)
-        pts = np.concatenate([np.linspace(a, b, 9) for a, b in zip(cl[:-1], cl[1:])])
-        s_c, d_c = min((graph.frenet(lane, q) for q in pts), key=lambda r: abs(r[1]))
-        if abs(d_c) < lo.width / 2 and 0.0 < s_c < lo.length:
-            half = graph.lanes[xid].width / 2
-            bands.append((s_c - half, s_c + half))
-    return sorted(bands)
-
-
 def clear_stop(graph: LaneGraph, lane: str, s: float, length: float, margin: float = 0.5) -> tuple[str, float]:
     """The nearest (lane, station) to (lane, s) where a stopped vehicle of `length` stands off
     junction lanes and clear of crosswalks: a junction lane gives way to the end of the lane
@@ -416,7 +394,7 @@ def clear_stop(graph: LaneGraph, lane: str, s: float, length: float, margin: flo
             return lane, s
         lane, s = min(opts, key=lambda o: float(np.linalg.norm(np.asarray(graph.to_xy(*o)[0]) - here)))
         lo = graph.lanes[lane]
-    bands = crosswalk_bands(graph, lane)
+    bands = graph.crosswalk_bands(lane)
     free = lambda st: half - margin <= st <= lo.length - (half - margin) and \
         all(st + half <= a or st - half >= b for a, b in bands)
     if free(s):

@@ -183,8 +183,10 @@ def _p(intent, texts, applies="any", *extra):
 
 _TURN_VERBS = "turn|go|head|swing|veer|bear|hang|take|make|steer|hook|cut|bend|curve|swerve|drive|continue|proceed"
 _LC_VERBS = "change|switch|move|merge|shift|cut|swerve|slide|drift|veer|pull|go|get|steer|enter|head|swap|weave|ease|nudge"
-PATTERNS: list[Pattern] = [
-    # --- passive voice: "followed by a car" (the captured agent acts on the owner)
+
+# Passive voice: "followed by a car" (the captured agent acts on the owner). Read as movements, and
+# as placements too, so that their "by @" is not taken for "near @".
+PASSIVE_PATTERNS: list[Pattern] = [
     *_p("by:chase", ["is|are|get ?being chase|pursue by @", "chase|pursue by @"]),
     *_p("by:follow", ["is|are|get ?being follow|tail|trail|tailgate by @", "follow|tail|trail|tailgate by @"]),
     *_p("by:overtake", ["is|are|get ?being overtake|pass by @", "overtake|pass by @"], "vehicle"),
@@ -193,6 +195,10 @@ PATTERNS: list[Pattern] = [
     *_p("by:pick_up", ["is|are|get ?being pick up by @", "pick up by @"], "pedestrian"),
     *_p("by:drop_off", ["is|are|get ?being drop off by @", "drop off by @", "get|gets|climb out of @",
                         "get|gets|step|steps off @"], "pedestrian"),
+]
+
+PATTERNS: list[Pattern] = [
+    *PASSIVE_PATTERNS,
     # --- interactions between pedestrians
     *_p("arm_around_shoulder", ["arm around @ shoulder", "arm around @", "arm in arm ?with @", "arm in arm",
                                  "arms around each other", "arm around each other", "arm over @ shoulder",
@@ -269,15 +275,7 @@ PATTERNS: list[Pattern] = [
 
 # Placement hints: intent -> patterns. `@` captures the agent the hint is relative to.
 PLACEMENT_PATTERNS: list[Pattern] = [
-    # --- passive voice: "followed by a car" (the captured agent acts on the owner)
-    *_p("by:chase", ["is|are|get ?being chase|pursue by @", "chase|pursue by @"]),
-    *_p("by:follow", ["is|are|get ?being follow|tail|trail|tailgate by @", "follow|tail|trail|tailgate by @"]),
-    *_p("by:overtake", ["is|are|get ?being overtake|pass by @", "overtake|pass by @"], "vehicle"),
-    *_p("by:push", ["is|are|get ?being push|shove|nudge by @", "push|shove|nudge by @"], "pedestrian"),
-    *_p("by:pat", ["is|are|get ?being pat|tap by @", "pat|tap by @"], "pedestrian"),
-    *_p("by:pick_up", ["is|are|get ?being pick up by @", "pick up by @"], "pedestrian"),
-    *_p("by:drop_off", ["is|are|get ?being drop off by @", "drop off by @", "get|gets|climb out of @",
-                        "get|gets|step|steps off @"], "pedestrian"),
+    *PASSIVE_PATTERNS,
     *_p("oncoming", ["oncoming", "from ~ opposite direction", "in ~ opposite direction", "other way", "opposite way",
                      "toward|towards @", "come|drive|head toward|towards", "from other side", "facing @"]),
     *_p("crossing", ["from ~ left|right", "from ~ sidestreet|side", "cross traffic", "perpendicular", "cross @ path",
@@ -1207,10 +1205,7 @@ class Understanding:
             if target is None:
                 raise PlanError(f"cannot tell who acts in clause '{clause}'")
             actor = sc.get(target)
-            if intent in ("by:pick_up", "by:drop_off"):
-                self._add_step(actor, intent[3:], ag.id, clause)
-            else:
-                self._add_step(actor, intent[3:], ag.id, clause)
+            self._add_step(actor, intent[3:], ag.id, clause)
             return
         if intent == "chase":
             ag.run = True

@@ -289,9 +289,6 @@ def _candidates(scene: Scene, agent: dict, answer: dict, fp, dep_plan) -> list[t
                                                                                                   scene.lane_cache)]
         if there:
             return sorted(there, key=lambda r: r[0])
-        note = f"{agent['id']}: no start {rel.replace('_', ' ')} suits its movement; it starts where the movement can"
-        if note not in scene.notes:
-            scene.notes.append(note)
     _note_relation_fallback(scene, agent, rel, ref)
     pool = kp.vehicle_candidates(g) if kind == "vehicle" else kp.pedestrian_candidates(g)
     out = []
@@ -452,11 +449,15 @@ def _relation_prescore(scene: Scene, c: kp.Cursor, kind: str, rel: str, ref: Act
 
 def _note_relation_fallback(scene: Scene, agent: dict, rel: str, ref: ActorPlan | None) -> None:
     """No exact start behind / ahead of / beside `ref` (no room on its lane, or none that suits the
-    movement): the nearest start that does is used, and the plan's notes say so."""
-    if ref is None or rel not in ("behind", "ahead", "beside"):
+    movement), or at the junction / crosswalk it was to wait at: the nearest start that suits the
+    movement is used, and the plan's notes say so."""
+    if rel in agents.PLACE_RELATIONS:
+        note = f"{agent['id']}: no start {rel.replace('_', ' ')} suits its movement; it starts where the movement can"
+    elif ref is not None and rel in ("behind", "ahead", "beside"):
+        note = (f"{agent['id']}: no start {rel} {ref.id} suits its movement on this map (no room on that lane, "
+                f"or the lane does not lead there); it starts at the nearest start that does")
+    else:
         return
-    note = (f"{agent['id']}: no start {rel.replace('_', ' ')} {ref.id} suits its movement on this map "
-            f"(no room on that lane, or the lane does not lead there); it starts at the nearest start that does")
     if note not in scene.notes:
         scene.notes.append(note)
 
@@ -566,11 +567,11 @@ def _full_score(scene: Scene, agent: dict, answer: dict, fp, traj: Trajectory, r
 
 
 def _place_starts(scene: Scene, kind: str, fp, rel: str) -> list[tuple[float, kp.Cursor]]:
-    """(pre-score, start) for a static agent waiting at a place: a vehicle at the stop line of a
-    lane into a junction (a crosswalk: the one whose stop line is nearest a crosswalk), facing it,
-    with starts a car length further back in case that spot is taken; a pedestrian on the kerb at
-    a crosswalk's end facing the road (a corner: the same, on maps with crosswalks), else on the
-    sidewalk nearest the junction."""
+    """(pre-score, start) for an agent that waits at a place, and may move off from there: a vehicle
+    at the stop line of a lane into a junction (a crosswalk: before a crosswalk across its lane),
+    facing it, with starts a car length further back in case that spot is taken; a pedestrian on
+    the kerb at a crosswalk's end facing the road (a corner: the same, on maps with crosswalks),
+    else on the sidewalk nearest the junction."""
     g = scene.graph
     xwalks = [np.asarray(e[1]) for e in kp.crosswalk_ends(g)]
     junctions = [np.asarray(g.lanes[lid].centerline) for lid in g.lanes if g.lanes[lid].is_intersection]
@@ -616,10 +617,10 @@ def _stop_lines(g: LaneGraph, lane: str, rel: str) -> list[float]:
     such as Argoverse 2 draw crosswalks inside the junction), or at the lane's end into a junction,
     moved back before a crosswalk that lies across its last metres (at_junction)."""
     lo = g.lanes[lane]
-    bands = kp.crosswalk_bands(g, lane)
+    bands = g.crosswalk_bands(lane)
     if rel == "at_crosswalk":
         ahead = [lo.length + min(a, 0.0) for nxt in lo.successors if g.lanes[nxt].is_intersection
-                 for a, _ in kp.crosswalk_bands(g, nxt) if a < 6.0]
+                 for a, _ in g.crosswalk_bands(nxt) if a < 6.0]
         return [a for a, _ in bands] + ahead[:1]
     if kp.junction_distance(g, lane, lo.length) > 0.5:
         return []  # it does not end at a junction
@@ -634,20 +635,12 @@ def _head(traj: Trajectory, n: int) -> Trajectory:
     return Trajectory(t=traj.t[:n], x=traj.x[:n], y=traj.y[:n], heading=traj.heading[:n], speed=traj.speed[:n])
 
 
-def _place_static(scene: Scene, agent: dict, fp, dep_plan):
+def _static_pool(scene: Scene, kind: str, fp, rel: str, ref: ActorPlan | None) -> list[tuple[float, kp.Cursor]]:
+    """(pre-score, start) for a static agent with no exact start: vehicles parked at the kerb (away
+    from junctions), pedestrians on a sidewalk (a crossing's kerb where the map has none)."""
     g = scene.graph
-    kind = agent["type"]
-    rel, of = _rel(agent)
-    ref = scene.plans.get(of) if of else dep_plan
-    direct = _relative_starts(scene, agent, fp, rel, ref)
     cands: list[tuple[float, kp.Cursor]] = []
-    if not direct:
-        _note_relation_fallback(scene, agent, rel, ref)
-    if direct:
-        cands = [(0.5 * i, c) for i, c in enumerate(direct)]
-    elif rel in agents.PLACE_RELATIONS:
-        cands = _place_starts(scene, kind, fp, rel)
-    elif kind == "vehicle":
+    if kind == "vehicle":
         parking = g.kind_ids(("parking", "shoulder"))
         pool = []
         for lid in parking:
@@ -677,6 +670,22 @@ def _place_static(scene: Scene, agent: dict, fp, dep_plan):
                 s += 3.0  # not on a crossing's landing, where a car would stop on the crossing
             s += _relation_prescore(scene, c, kind, rel, ref) + float(scene.rng.uniform(0, 1.5))
             cands.append((s, c))
+    return cands
+
+
+def _place_static(scene: Scene, agent: dict, fp, dep_plan):
+    g = scene.graph
+    kind = agent["type"]
+    rel, of = _rel(agent)
+    ref = scene.plans.get(of) if of else dep_plan
+    direct = _relative_starts(scene, agent, fp, rel, ref)
+    if direct:
+        cands = [(0.5 * i, c) for i, c in enumerate(direct)]
+    elif rel in agents.PLACE_RELATIONS:
+        cands = _place_starts(scene, kind, fp, rel)
+    else:
+        _note_relation_fallback(scene, agent, rel, ref)
+        cands = _static_pool(scene, kind, fp, rel, ref)
     cands.sort(key=lambda r: r[0])
     for s0, c in cands[: max(scene.cfg.candidates * 3, 30)]:
         ahead = np.array([math.cos(c.heading), math.sin(c.heading)])

@@ -49,6 +49,13 @@ from ..schema import ActorPlan, ScenePlan, Trajectory
 VEHICLE_HZ = 10.0
 PEDESTRIAN_HZ = 30.0
 CONTACT_MARGIN = 0.0  # m: executed tracks are tested for real contact, not the planner's safety margin
+# scene notes that say the same for a whole batch (`chatdyn generate` prints them once, not per scene)
+LABELS_NOTE = "behaviours and interactions are labels from the plan, not physically executed: "
+NOT_SIMULATED_NOTE = "were NOT physically simulated"
+
+
+def is_batch_note(note: str) -> bool:
+    return note.startswith(LABELS_NOTE) or NOT_SIMULATED_NOTE in note
 
 Progress = Callable[[str, int, int], None]  # (stage, done, total)
 
@@ -329,7 +336,7 @@ def execute_plans(plans: list[ScenePlan], *, device=None, vehicle_params=None, p
             scene.extra["pedestrian_groups"] = interaction_groups(live[pi])
             not_run = [s.actor_id for s in mine if scene.actor(s.actor_id).frames is None]
             if not_run:
-                scene.notes.append(f"pedestrians {', '.join(not_run)} were NOT physically simulated ({reason}); their "
+                scene.notes.append(f"pedestrians {', '.join(not_run)} {NOT_SIMULATED_NOTE} ({reason}); their "
                                    f"frames are the planned {VEHICLE_HZ:g} Hz path, marked \"executed\": false")
         labels = _labels(scene)
         if labels["behaviors"] or labels["interactions"]:
@@ -337,8 +344,7 @@ def execute_plans(plans: list[ScenePlan], *, device=None, vehicle_params=None, p
             parts = [f"{k}: {v}" for k, v in labels["behaviors"].items()]
             parts += [f"{it.get('type')} ({', '.join(map(str, it.get('actors') or []))})"
                       for it in labels["interactions"]]
-            scene.notes.append("behaviours and interactions are labels from the plan, not physically executed: "
-                               + "; ".join(parts))
+            scene.notes.append(LABELS_NOTE + "; ".join(parts))
         scene.extra["timebase"] = _timebase(scene)
         if pi not in errors:
             hits = executed_collisions(scene)

@@ -120,16 +120,15 @@ def summary_table(run, written: list[dict]):
     return table
 
 
-# notes printed once for the whole batch above; every note stays in scene.json and summary.json
-_BATCH_NOTES = ("behaviours and interactions are labels", "pedestrians ")
-MAX_NOTES_SHOWN = 8
+MAX_NOTES_SHOWN = 8  # every note stays in scene.json and summary.json
 
 
 def _print_notes(console, result) -> None:
     """What the planner and executors could not do as asked (words not read, starts moved,
     unresolved contacts, ...), scene by scene, so that no such note goes by unseen."""
-    notes = [(r.index, n) for r in result.results if r.ok for n in r.scene.notes
-             if not any(n.startswith(p) for p in _BATCH_NOTES)]
+    from .execute import is_batch_note  # those are printed once for the batch, above
+
+    notes = [(r.index, n) for r in result.results if r.ok for n in r.scene.notes if not is_batch_note(n)]
     if not notes:
         return
     console.print("notes (as in summary.json):")

@@ -57,7 +57,7 @@ SAMPLING = ("frame", "clip", "mixed")
 def sampling_weights(clip_of: np.ndarray, mode: str) -> np.ndarray:
     """Probabilities of items (frames or window starts) that belong to clips `clip_of`: "frame" =
     every item alike, "clip" = every clip alike and items uniform within it (AMP's equal motion weights),
-    "mixed" = half of each (session 9: "clip" halved the lag on fast paths and cost slow walks some style)."""
+    "mixed" = half of each ("clip" halved the lag on fast paths and cost slow walks some style)."""
     if mode not in SAMPLING:
         raise ValueError(f"sampling must be one of {SAMPLING}, not {mode!r}")
     clip_of = np.asarray(clip_of)
