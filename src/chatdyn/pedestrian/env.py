@@ -72,6 +72,9 @@ class EnvConfig:
     # "mixed" = half of each.
     # The executor always starts from "frame" draws of its own start clips.
     init_sampling: str = "frame"
+    # the PD action space (humanoid.pd_action_map): "range" = the joint ranges' middles (every policy
+    # trained up to session 10), "pose" = a relaxed standing pose at action 0
+    pd_offset: str = "range"
 
 
 @jax.tree_util.register_dataclass
@@ -159,8 +162,11 @@ class PedestrianEnv:
             raise ValueError(f"timestep {self.mj_model.opt.timestep} does not divide the control period")
         self.dt = 1.0 / config.control_hz
         lo, hi = self.mj_model.actuator_ctrlrange.T
-        self._act_mid = jnp.asarray((lo + hi) / 2, jnp.float32)
-        self._act_half = jnp.asarray((hi - lo) / 2, jnp.float32)
+        try:
+            off, half = H.pd_action_map(config.pd_offset, lo, hi)
+        except ValueError as e:
+            raise ValueError(f"EnvConfig.pd_offset: {e}") from None
+        self._act_mid, self._act_half = jnp.asarray(off), jnp.asarray(half)
         self.action_size = int(self.mj_model.nu)
         self.path_len = path_len_of(config)
         # planner paths in the local frame (origin, heading +x), (P, path_len, 2); None: random paths only

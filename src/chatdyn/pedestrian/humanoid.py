@@ -62,6 +62,36 @@ def model():
     return m
 
 
+# A relaxed standing pose (radians; unnamed hinges 0): about the mean hinge angles of the permissive
+# walk/run clips (frame- and clip-weighted means, rounded; left/right mirrored). `pd_action_map("pose")`
+# centres the PD action space here. The joint ranges' middles (the "range" map, AMP's convention) hold
+# the arms ~70 degrees out and the elbows bent 80 degrees at action 0, and a policy trained from there
+# kept much of that (its hands 18 cm higher than the clips'; the discriminator's main tell).
+_NEUTRAL = {"abdomen_y": 0.05, "right_shoulder_x": -0.35, "right_shoulder_z": 0.3, "right_elbow": -0.7,
+            "right_hip_y": -0.25, "right_hip_z": -0.07, "right_knee": 0.55}
+NEUTRAL_POSE = np.array([_NEUTRAL.get(n, MIRROR_JOINT_SIGN[MIRROR_JOINT_PERM[i]] * _NEUTRAL.get(_mirror_name(n), 0.0))
+                         for i, n in enumerate(JOINT_NAMES)], np.float32)
+PD_ACTION_MAPS = ("range", "pose")
+
+
+def pd_action_map(kind: str, ctrl_lo: np.ndarray, ctrl_hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(offset, scale), float32, of the PD targets `offset + scale * clip(a, -1, 1)`; the actuators are
+    ctrllimited, so C MuJoCo and MJX clamp the targets into the joint ranges.
+
+    "range": the middle of every joint range, half its width (a = -1..1 spans the range exactly).
+    "pose": NEUTRAL_POSE, scaled by its larger distance to a limit (the whole range stays reachable;
+    targets past the nearer limit are clamped)."""
+    lo, hi = np.asarray(ctrl_lo, np.float64), np.asarray(ctrl_hi, np.float64)
+    if kind == "range":
+        off, scale = (lo + hi) / 2, (hi - lo) / 2
+    elif kind == "pose":
+        off = np.clip(NEUTRAL_POSE.astype(np.float64), lo, hi)
+        scale = np.maximum(hi - off, off - lo)
+    else:
+        raise ValueError(f"pd_action_map: unknown kind {kind!r} (one of {', '.join(PD_ACTION_MAPS)})")
+    return off.astype(np.float32), scale.astype(np.float32)
+
+
 def joint_limits() -> tuple[np.ndarray, np.ndarray]:
     m = model()
     return m.jnt_range[1:, 0].copy(), m.jnt_range[1:, 1].copy()

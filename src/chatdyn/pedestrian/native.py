@@ -4,8 +4,8 @@
 
 Same semantics as the executor's batched MJX rollout (executor._rollout_fn's `run`): the env's executor-mode
 start (a reference frame chosen from the key, lifted out of the floor, turned to the path heading), PD targets
-`act_mid + act_half * action_scale * clip(a)`, `substeps` physics steps per control step with the qvel clip
-after each one, the blow-up freeze and `fell` as the env computes them. Only the observation, normalisation
+`act_mid + act_half * action_scale * clip(a)` (humanoid.pd_action_map), `substeps` physics steps per control step
+with the qvel clip after each one, the blow-up freeze and `fell` as the env computes them. Only the observation, normalisation
 and policy MLP run in JAX, batched over pedestrians, so a cold call compiles one small function instead of
 the MJX physics (about a minute of XLA time on a 2-core CPU).
 
@@ -93,6 +93,7 @@ def native_env(cfg: EnvConfig) -> NativeEnv:
     if substeps < 1 or abs(substeps * m.opt.timestep * cfg.control_hz - 1) > 1e-3:
         raise ValueError(f"timestep {m.opt.timestep} does not divide the control period")
     lo, hi = m.actuator_ctrlrange.T
+    off, half = H.pd_action_map(cfg.pd_offset, lo, hi)
     lim = np.concatenate([np.full(3, cfg.max_root_lin_vel), np.full(3, cfg.max_root_ang_vel),
                           np.full(m.nv - 6, cfg.max_joint_vel)]).astype(np.float32)
     ref_qpos, ref_qvel = _reference_library()
@@ -100,7 +101,7 @@ def native_env(cfg: EnvConfig) -> NativeEnv:
         cfg=cfg, mj_model=m, substeps=substeps,
         path_len=cfg.episode_steps + cfg.traj_points * cfg.traj_stride + 2,
         obs_size=Fe.PROPRIO_SIZE + 2 * cfg.traj_points + cfg.task_slots + cfg.task_kinds,
-        action_size=int(m.nu), act_mid=((lo + hi) / 2).astype(np.float32), act_half=((hi - lo) / 2).astype(np.float32),
+        action_size=int(m.nu), act_mid=off, act_half=half,
         qvel_limit=np.where(lim > 0, lim, np.inf).astype(np.float32), ref_qpos=ref_qpos, ref_qvel=ref_qvel)
 
 
