@@ -157,6 +157,22 @@ def test_bad_input_is_a_clear_error(policy):
         native.rollout_native(policy, _paths(env.path_len)[:2], N_FRAMES, jax.random.split(jax.random.PRNGKey(0), 3))
 
 
+def test_rest_starts_take_a_share_of_the_frame_velocities(policy):
+    import dataclasses
+
+    from chatdyn.pedestrian import executor, native
+
+    env = _env(policy)
+    assert env.cfg.rest_start_vel_scale == executor.REST_START_VEL_SCALE < 1  # the executor's rollouts scale
+    full = native.native_env(dataclasses.replace(env.cfg, rest_start_vel_scale=1.0))
+    paths = _paths(env.path_len)
+    keys = jax.random.split(jax.random.PRNGKey(3), len(paths))
+    (q, v), (q1, v1) = native.start_states(env, paths, keys), native.start_states(full, paths, keys)
+    np.testing.assert_array_equal(q, q1)
+    np.testing.assert_allclose(v[3], executor.REST_START_VEL_SCALE * v1[3])  # the standing one
+    np.testing.assert_array_equal(v[:3], v1[:3])  # the three that walk from the start
+
+
 # -- slow: against MJX ---------------------------------------------------------------------------------
 @pytest.fixture(scope="session")
 def mjx_open_loop(policy):

@@ -75,6 +75,11 @@ class EnvConfig:
     # the PD action space (humanoid.pd_action_map): "range" = the joint ranges' middles (every policy
     # trained up to session 10), "pose" = a relaxed standing pose at action 0
     pd_offset: str = "range"
+    # Executor only (1 = off, as in training): a path that starts at rest (start_is_at_rest) starts
+    # from its reference frame with this share of the frame's velocities. The start frames are walks;
+    # at full speed a pedestrian meant to stand lurched ~0.45 m and fell more often (see
+    # executor.REST_START_VEL_SCALE).
+    rest_start_vel_scale: float = 1.0
 
 
 @jax.tree_util.register_dataclass
@@ -95,6 +100,16 @@ def body_velocities(d: mjx.Data) -> tuple[jax.Array, jax.Array]:
     # cvel is expressed at the subtree centre of mass of the root body
     offset = d.xpos[1:] - d.subtree_com[1]
     return lin_com + jnp.cross(ang, offset), ang
+
+
+REST_SPEED = 0.3  # m/s: a path slower than this over its first REST_FRAMES frames starts at rest
+REST_FRAMES = 10  # 1/3 s at 30 Hz
+
+
+def start_is_at_rest(path, xp=jnp):
+    """Whether an executor path (L, 2) at the control rate starts at rest (works on batches (..., L, 2))."""
+    k = min(REST_FRAMES, path.shape[-2] - 1)
+    return xp.linalg.norm(path[..., k, :] - path[..., 0, :], axis=-1) < REST_SPEED * k / 30.0
 
 
 def path_len_of(cfg: EnvConfig) -> int:
@@ -274,6 +289,8 @@ class PedestrianEnv:
             c, s = jnp.cos(want - yaw), jnp.sin(want - yaw)
             rz = jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
             qvel = qvel.at[:3].set(rz @ qvel[:3])  # angular part is in the pelvis frame: unchanged
+            if self.cfg.rest_start_vel_scale != 1.0:
+                qvel = jnp.where(start_is_at_rest(path), self.cfg.rest_start_vel_scale * qvel, qvel)
             yaw = want
         else:
             local, _ = random_path(k_path, self.cfg, self.path_len, self.dt)

@@ -43,6 +43,12 @@ INIT_CLIPS = ("motions/isaaclab_amp/humanoid_walk.npz",)  # reference starts: a 
 # m: the observed path waits while the humanoid is further than this behind it (EnvConfig.max_lead);
 # inside the 3 m at which the shipped policy's training episodes ended
 MAX_LEAD = 2.0
+# A pedestrian whose path starts at rest starts from its (walking) start frame with this share of the
+# frame's velocities (EnvConfig.rest_start_vel_scale). Policy 3044, C MuJoCo, 256 paths each: standing
+# for 10 s, lurch 0.45 -> 0.08 m and falls 8 -> 0; standing 1-4 s then walking, E_f 0.34 -> 0.13 m and
+# falls 17 -> 7; on the held-out random paths (512) E_f 0.165 -> 0.154 m, falls 8 -> 9. 0.15 and 0 fell
+# more, 0.6 lurched more.
+REST_START_VEL_SCALE = 0.3
 
 
 @dataclass(frozen=True)
@@ -171,7 +177,7 @@ def rollout_env_config(env_config: EnvConfig, n_frames: int, max_lead: float | N
     observed path waits for a humanoid that falls more than `max_lead` behind (default MAX_LEAD; 0: off)."""
     return dataclasses.replace(env_config, episode_steps=n_frames, fallen_init_prob=0.0, perturb_init_prob=0.0,
                                max_deviation=1e9, max_lead=MAX_LEAD if max_lead is None else max_lead,
-                               init_sampling="frame")
+                               init_sampling="frame", rest_start_vel_scale=REST_START_VEL_SCALE)
 
 
 @lru_cache(maxsize=8)
