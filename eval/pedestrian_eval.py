@@ -12,6 +12,10 @@ Any weight file written by `train/train_pedestrian.py --export`, or a training c
   reward exp(-2 |p_hat - p|) scores), over all frames and paths; E_path: mean distance from the
   pelvis to the nearest point of the path polyline. Fall rate: share of paths on which the head or
   pelvis dropped below the env's fall heights at any frame.
+* Planner paths (`--plan-paths`): the pedestrian trajectories of offline plans of the planner
+  evaluation's instructions (eval/plan_instructions.json, plan_heldout*.json, on their maps; training's
+  plan pool uses other instructions), 30 Hz, cut or held to `--seconds`: the waits, crossings and
+  kerb-side stops the executor meets in scenes. E_f, E_path and falls as above.
 * FID / Div: hand-crafted kinetic features in the way PACER+ evaluates them (AIST++-style "kinetic"
   features): for each of the 15 bodies in 1 s windows, the mean horizontal and vertical kinetic
   energy per unit mass and the mean acceleration magnitude (45 numbers per window). Both sets are
@@ -53,6 +57,20 @@ def heldout_paths(n: int, seconds: float, seed: int, max_speed: float | None = N
     keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(np.arange(n))
     pts, _ = jax.jit(jax.vmap(lambda k: random_path(k, cfg, frames, 1.0 / FPS)))(keys)
     return np.asarray(pts, np.float64)
+
+
+def planner_eval_paths(n: int, seconds: float, seed: int) -> np.ndarray:
+    """(n, frames, 2) pedestrian paths from offline plans of the planner evaluation's instructions."""
+    from chatdyn.pedestrian.plan_paths import planner_paths
+
+    root = Path(__file__).resolve().parent
+    items = [it for f in ("plan_instructions.json", "plan_heldout.json", "plan_heldout2.json")
+             for it in json.loads((root / f).read_text())]
+    jobs: dict[str, list[str]] = {}
+    for it in items:
+        jobs.setdefault(it["map"], []).append(it["instruction"])
+    frames = int(round(seconds * FPS)) + 1
+    return planner_paths(n, frames, seed=seed, duration=seconds + 2.0, jobs=sorted(jobs.items())).astype(np.float64)
 
 
 def kinetic_features(body_pos: np.ndarray, fps: float = FPS) -> np.ndarray:
@@ -166,6 +184,15 @@ def markdown(result: dict) -> str:
                      f"{fmt(r['FID'], 2)} | {fmt(r['Div'], 2)} | {fmt(r['l-FID'], 2)} | {fmt(r['l-Div'], 2)} |")
     for name, ef in PAPER_EF.items():
         lines.append(f"| {name} | {ef:.3f} | | | | | | |")
+    if result.get("plan_paths"):
+        lines += ["", f"Planner's pedestrian paths: {result['plan_paths']} trajectories of offline plans of the planner "
+                  "evaluation's instructions (eval/plan_*.json), cut or held to the same length:", "",
+                  "| Method | E_f (m) ↓ | E_path (m) ↓ | fall rate ↓ | E_f without falls (m) |", "|---|---|---|---|---|"]
+        for name, r in result["methods"].items():
+            if r is not None and r.get("planner"):
+                pr = r["planner"]
+                lines.append(f"| {name} | {fmt(pr['E_f'])} | {fmt(pr['E_path'])} | {fmt(100 * pr['fall_rate'], 1)} % | "
+                             f"{fmt(pr['E_f_no_fall'])} |")
     lines += ["", "Targets: E_f <= 0.10 m with fall rate <= 2 % over 10 s paths; FID better than both baselines.",
               "Kinetic-feature FID/Div are ours (see eval/pedestrian_eval.py), not comparable to the paper's numbers."]
     for name, r in result["methods"].items():
@@ -182,6 +209,7 @@ def main(argv=None) -> int:
     ap.add_argument("--direct-pd-weights", type=Path, default=None, help="baseline: plain AMP, direct PD actions")
     ap.add_argument("--paths", type=int, default=256)
     ap.add_argument("--low-paths", type=int, default=None, help="low-speed paths (default: --paths)")
+    ap.add_argument("--plan-paths", type=int, default=256, help="pedestrian paths from offline plans (0: none)")
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--backend", choices=["mjx", "native"], default="mjx",
@@ -197,11 +225,12 @@ def main(argv=None) -> int:
     low_n = args.low_paths if args.low_paths is not None else args.paths
     paths = heldout_paths(args.paths, args.seconds, args.seed)
     low = heldout_paths(low_n, args.seconds, args.seed + 1, max_speed=LOW_SPEED)
+    planned = planner_eval_paths(args.plan_paths, args.seconds, args.seed) if args.plan_paths > 0 else None
     ref, ref_speed = reference_features(load_default_library())
     ref_low = ref[ref_speed < LOW_SPEED]
     norm_all, norm_low = (ref - ref.mean(0)) / (ref.std(0) + 1e-6), (ref_low - ref.mean(0)) / (ref.std(0) + 1e-6)
     result = {"command": "python " + " ".join([sys.argv[0]] + list(argv if argv is not None else sys.argv[1:])),
-              "device": str(jax.devices()[0]), "physics": args.backend, "paths": args.paths, "low_paths": low_n, "seconds": args.seconds,
+              "device": str(jax.devices()[0]), "physics": args.backend, "paths": args.paths, "low_paths": low_n, "plan_paths": args.plan_paths, "seconds": args.seconds,
               "seed": args.seed, "reference": {"windows": int(len(ref)), "low_windows": int(len(ref_low)),
                                                "Div": diversity(norm_all), "l-Div": diversity(norm_low)},
               "methods": {}}
@@ -217,10 +246,12 @@ def main(argv=None) -> int:
         lo = realism(feats_low, ref_low) if len(ref_low) > 1 else {"FID": float("nan"), "Div": float("nan")}
         control = ("hierarchical: latent %d-D over a pretrained low level" % policy.low.latent_dim
                    if policy.low is not None else "direct PD targets")
+        if planned is not None:
+            r["planner"] = evaluate(policy, planned, args.seed + 2, args.backend)[0]
         r.update({"l-FID": lo["FID"], "l-Div": lo["Div"], "low": r_low, "weights": str(w), "control": control,
                   "meta": {k: policy.meta.get(k) for k in ("command", "iteration", "device") if k in policy.meta}})
         result["methods"][name] = r
-        print(name, json.dumps({k: v for k, v in r.items() if k not in ("low", "meta")}), flush=True)
+        print(name, json.dumps({k: v for k, v in r.items() if k not in ("low", "meta", "planner")}), flush=True)
     ours = result["methods"]["ours (PPO + AMP)"]
     if result["methods"]["AMP, direct PD"] is None and ours["control"] == "direct PD targets":
         # the policy given as ours is itself of the baseline's form: say so rather than compare it to nothing

@@ -200,3 +200,18 @@ def test_waiting_at_the_light_then_turning_starts_at_the_stop_line_at_rest():
     (a, _), = g.crosswalk_bands(start["lane"])
     assert 0.0 < a - front < 1.5  # at the stop line, before the crosswalk
     assert float(car.trajectory.speed[0]) == 0.0 and float(car.trajectory.speed.max()) > 5.0  # then it goes
+
+
+def test_a_pedestrian_walking_back_to_someone_turns_first_instead_of_a_hairpin():
+    # the pusher is placed beside the woman and walks back to her: its start faces the way it walks
+    for text in ("A man pushes a woman.", "A woman taps a man on the back."):
+        plan = plan_scene(text, "procedural:intersection", seed=0)
+        for a in plan.actors:
+            tr = a.trajectory
+            d = np.diff(np.stack([tr.x, tr.y], 1), axis=0)
+            moving = np.linalg.norm(d, axis=1) > 1e-3
+            if a.kind != "pedestrian" or moving.sum() < 5:
+                continue
+            h = np.arctan2(d[moving, 1], d[moving, 0])
+            turn = np.abs(np.angle(np.exp(1j * (h[:5] - tr.heading[0]))))
+            assert turn.max() < math.pi / 2, (text, a.id, turn.round(2))

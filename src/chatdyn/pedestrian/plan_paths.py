@@ -42,22 +42,24 @@ def to_local(t: np.ndarray, x: np.ndarray, y: np.ndarray, heading0: float, path_
     return xy.astype(np.float32)
 
 
-def planner_paths(n: int, path_len: int, seed: int = 0, duration: float = 12.0, workers: int | None = None) -> np.ndarray:
-    """(n, path_len, 2) pedestrian paths from offline plans of INSTRUCTIONS on MAPS (deterministic).
-    Instructions the planner refuses on a map (it says why in a PlanFailure) add no path; rounds with
-    new seeds continue until n paths are collected."""
+def planner_paths(n: int, path_len: int, seed: int = 0, duration: float = 12.0, workers: int | None = None,
+                  jobs: list[tuple[str, list[str]]] | None = None) -> np.ndarray:
+    """(n, path_len, 2) pedestrian paths from offline plans (deterministic): of `jobs`, (map spec,
+    instructions) pairs, by default INSTRUCTIONS on each of MAPS (the training pool). Instructions the
+    planner refuses on a map (it says why in a PlanFailure) add no path; rounds with new seeds
+    continue until n paths are collected."""
     from chatdyn.map import load_map
     from chatdyn.plan.planner import PlanFailure
     from chatdyn.scene.generate import plan_batch
 
     if n < 1 or path_len < 2:
         raise ChatDynError(f"planner_paths: need n >= 1 and path_len >= 2, got {n}, {path_len}")
+    jobs = [(spec, list(INSTRUCTIONS)) for spec in MAPS] if jobs is None else [(m, list(t)) for m, t in jobs]
     out: list[np.ndarray] = []
     rounds = 0
     while len(out) < n:
-        for m, spec in enumerate(MAPS):
-            texts = list(INSTRUCTIONS)
-            base = seed + 1000 * (rounds * len(MAPS) + m)
+        for m, (spec, texts) in enumerate(jobs):
+            base = seed + 1000 * (rounds * len(jobs) + m)
             plans = plan_batch(texts, spec, load_map(spec), base, "offline", duration, workers=workers)
             for p in plans:
                 if isinstance(p, PlanFailure):

@@ -378,6 +378,21 @@ def resolve(graph: LaneGraph, start: Cursor, keypoints: list[dict], kind: str, f
     return Resolved(pts, records, stop, cur, jumps)
 
 
+def face_first_waypoint(cur: Cursor, points: list, min_turn: float = math.pi / 2) -> Cursor:
+    """A pedestrian whose first waypoint lies more than `min_turn` off its start heading turns on the
+    spot to face it, instead of walking the hairpin a Bezier start tangent would draw (an actor
+    placed beside someone it walks back to; the executor's humanoid fell on such starts)."""
+    if not points:
+        return cur
+    ahead = np.asarray(points[0][0], float) - cur.xy
+    if np.linalg.norm(ahead) < 0.3:
+        return cur
+    h = math.atan2(ahead[1], ahead[0])
+    if abs(geo.wrap_angle(h - cur.heading)) <= min_turn:
+        return cur
+    return replace(cur, heading=float(h))
+
+
 def clear_stop(graph: LaneGraph, lane: str, s: float, length: float, margin: float = 0.5) -> tuple[str, float]:
     """The nearest (lane, station) to (lane, s) where a stopped vehicle of `length` stands off
     junction lanes and clear of crosswalks: a junction lane gives way to the end of the lane

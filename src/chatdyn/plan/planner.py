@@ -232,6 +232,8 @@ def _place_moving(scene: Scene, agent: dict, answer: dict, fp, dep, dep_plan, v0
             errors.append(f"actor {aid} ({what}): {e}")
             continue
         res = _extend(scene, res, kind, v_target, cur.xy)
+        if kind == "pedestrian":
+            cur = kp.face_first_waypoint(cur, res.points)
         traj = _time_path(scene, kind, [(cur.xy, cur.heading)] + res.points, v0, v_target, res.stop)
         score = score0 + _full_score(scene, agent, answer, fp, traj, res, dep_plan, v_target)
         if score is None or not np.isfinite(score):
