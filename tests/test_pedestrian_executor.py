@@ -134,7 +134,8 @@ def test_pedestrian_eval_tiny(tiny_policy, tmp_path):
 
     _, weights = tiny_policy
     out = tmp_path / "ped"
-    assert pedestrian_eval.main(["--weights", str(weights), "--paths", "2", "--seconds", "2", "--out", str(out)]) == 0
+    assert pedestrian_eval.main(["--weights", str(weights), "--paths", "2", "--plan-paths", "3", "--seconds", "2",
+                                 "--out", str(out)]) == 0
     res = json.loads(out.with_suffix(".json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
     ours = res["methods"]["ours (PPO + AMP)"]
     assert res["methods"]["PPO without AMP"] is None
@@ -143,8 +144,11 @@ def test_pedestrian_eval_tiny(tiny_policy, tmp_path):
     assert ours["E_f"] >= ours["E_path"] - 1e-9 and 0 <= ours["fall_rate"] <= 1
     assert ours["paths"] == 2 and ours["frames"] == 61 and ours["windows"] > 0
     assert res["reference"]["windows"] > 100 and res["reference"]["low_windows"] > 10
+    planned = ours["planner"]
+    assert planned["paths"] == 3 and planned["frames"] == 61 and 0 <= planned["fall_rate"] <= 1
+    assert planned["E_f"] >= planned["E_path"] - 1e-9
     md = out.with_suffix(".md").read_text()
-    assert "| Method | E_f (m)" in md and "not trained" in md
+    assert "| Method | E_f (m)" in md and "not trained" in md and "Planner's pedestrian paths: 3" in md
 
 
 def test_eval_metrics_on_known_inputs():

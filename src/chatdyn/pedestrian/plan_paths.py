@@ -69,6 +69,8 @@ def planner_paths(n: int, path_len: int, seed: int = 0, duration: float = 12.0, 
                     if a.kind != "pedestrian" or len(tr) < 2 or np.any(np.diff(tr.t) <= 0):
                         continue
                     out.append(to_local(tr.t, tr.x, tr.y, float(tr.heading[0]), path_len))
+            if len(out) >= n:
+                break
         rounds += 1
         if rounds > 50 and not out:
             raise ChatDynError("planner_paths: the planner produced no pedestrian trajectories")
