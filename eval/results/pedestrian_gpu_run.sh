@@ -33,7 +33,7 @@ grep -v '^{' $OUT/train_stdout.log | tail -8
 head -c 600 $OUT/pedestrian_train_log.jsonl; echo; tail -n 1 $OUT/pedestrian_train_log.jsonl
 ls -la $OUT $OUT/ckpt
 if [ "${EVAL:-0}" = 1 ]; then
-  timeout 150 python3 eval/pedestrian_eval.py --weights $OUT/policy.msgpack --paths 64 --low-paths 32 --seconds 10 \
+  timeout 150 python3 eval/pedestrian_eval.py --weights $OUT/policy.msgpack --paths 64 --low-paths 32 --plan-paths 64 --seconds 10 \
     --out $OUT/pedestrian > $OUT/eval.log 2>&1; echo "eval rc=$?"; grep '^| ours' $OUT/pedestrian.md
 fi
 if [ "${BENCH:-0}" = 1 ]; then

@@ -106,10 +106,10 @@ REST_SPEED = 0.3  # m/s: a path slower than this over its first REST_FRAMES fram
 REST_FRAMES = 10  # 1/3 s at 30 Hz
 
 
-def start_is_at_rest(path, xp=jnp):
-    """Whether an executor path (L, 2) at the control rate starts at rest (works on batches (..., L, 2))."""
+def start_is_at_rest(path, hz: float, xp=jnp):
+    """Whether an executor path (L, 2) sampled at `hz` (the control rate) starts at rest; batches (..., L, 2)."""
     k = min(REST_FRAMES, path.shape[-2] - 1)
-    return xp.linalg.norm(path[..., k, :] - path[..., 0, :], axis=-1) < REST_SPEED * k / 30.0
+    return xp.linalg.norm(path[..., k, :] - path[..., 0, :], axis=-1) < REST_SPEED * k / hz
 
 
 def path_len_of(cfg: EnvConfig) -> int:
@@ -290,7 +290,7 @@ class PedestrianEnv:
             rz = jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
             qvel = qvel.at[:3].set(rz @ qvel[:3])  # angular part is in the pelvis frame: unchanged
             if self.cfg.rest_start_vel_scale != 1.0:
-                qvel = jnp.where(start_is_at_rest(path), self.cfg.rest_start_vel_scale * qvel, qvel)
+                qvel = jnp.where(start_is_at_rest(path, self.cfg.control_hz), self.cfg.rest_start_vel_scale * qvel, qvel)
             yaw = want
         else:
             local, _ = random_path(k_path, self.cfg, self.path_len, self.dt)

@@ -153,7 +153,7 @@ def start_states(env: NativeEnv, paths: np.ndarray, keys: jax.Array) -> tuple[np
         c, s = np.cos(want - yaw), np.sin(want - yaw)
         qvel[i, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ qvel[i, :3]
     if env.cfg.rest_start_vel_scale != 1.0:
-        qvel[start_is_at_rest(np.asarray(paths, np.float64), np)] *= env.cfg.rest_start_vel_scale
+        qvel[start_is_at_rest(np.asarray(paths, np.float64), env.cfg.control_hz, np)] *= env.cfg.rest_start_vel_scale
     return qpos, qvel
 
 
