@@ -8,6 +8,12 @@ non-finite or were launched upwards (pelvis above 3 m): the solver setting must 
 
     python eval/bench_pedestrian.py --stability --batches 1000 --steps 150 --out eval/results/pedestrian_stability_cpu.json
 
+--variants runs the same measurement on changed physics settings (VARIANTS below: solver, line search,
+damping, timestep, contacts), each also as a bare scan of `mjx.step` (no observation, reward or
+qvel clip), to see which settings the throughput depends on:
+
+    python eval/bench_pedestrian.py --batches 8192 --steps 60 --variants model newton2 cg4 no_eulerdamp dt90
+
 --stability instead drives every env with uniformly random PD targets over the whole joint range
 (no resets) from a mix of fallen (50 %), perturbed (30 %) and reference starts, and counts blown-up
 steps (non-finite state, frozen by the env), launches (pelvis above 2 m / 3 m at any step), and how
@@ -53,26 +59,123 @@ def timed_random_rollout(env, batch: int, steps: int):
     return s2, compile_s, time.time() - t0
 
 
-def bench(batch: int, steps: int, iterations: int | None = None, ls_iterations: int | None = None) -> dict:
+def _set_opt(**kw):
+    def change(spec):
+        for k, v in kw.items():
+            setattr(spec.option, k, v)
+    return change
+
+
+def _disable(bit_name: str):
+    def change(spec):
+        import mujoco
+        spec.option.disableflags |= int(getattr(mujoco.mjtDisableBit, bit_name))
+    return change
+
+
+def _no_pairs(spec):
+    for p in list(spec.pairs):
+        spec.delete(p)
+
+
+def _no_limits(spec):
+    for j in spec.joints:
+        if j.type == 3:  # hinge
+            j.limited = 0
+
+
+def _solver(name: str, iterations: int, ls: int):
+    def change(spec):
+        import mujoco
+        spec.option.solver = int(getattr(mujoco.mjtSolver, name))
+        spec.option.iterations = iterations
+        spec.option.ls_iterations = ls
+    return change
+
+
+# name -> changes to our humanoid's MjSpec. "model" is the model as shipped (Newton 3 / ls 4, Euler with implicit
+# damping, 1/120 s, floor contacts + one shin pair). no_limits and no_pair are diagnostics (what those rows cost),
+# not settings to train with.
+VARIANTS = {
+    "model": [],
+    "newton2": [_set_opt(iterations=2)],
+    "ls2": [_set_opt(ls_iterations=2)],
+    "newton2_ls2": [_set_opt(iterations=2, ls_iterations=2)],
+    "cg4": [_solver("mjSOL_CG", 4, 4)],
+    "cg8": [_solver("mjSOL_CG", 8, 4)],
+    "no_eulerdamp": [_disable("mjDSBL_EULERDAMP")],
+    "no_warmstart": [_disable("mjDSBL_WARMSTART")],
+    "sparse": [_set_opt(jacobian=1)],
+    "dt90": [_set_opt(timestep=1.0 / 90.0)],
+    "dt90_newton2": [_set_opt(timestep=1.0 / 90.0, iterations=2)],
+    "no_pair": [_no_pairs],
+    "no_limits": [_no_limits],
+}
+
+
+def variant_model(name: str):
+    """Our humanoid with the named VARIANTS changes applied (through MjSpec, so derived sizes stay consistent)."""
+    import mujoco
+    from chatdyn.pedestrian import humanoid as H
+
+    if name not in VARIANTS:
+        raise SystemExit(f"unknown variant {name!r}; known: {', '.join(VARIANTS)}")
+    spec = mujoco.MjSpec.from_file(str(H.MODEL_PATH))
+    for change in VARIANTS[name]:
+        change(spec)
+    return spec.compile()
+
+
+def bare_physics_rate(mj_model, state_qpos, state_qvel, batch: int, steps: int) -> float:
+    """Physics steps/s of a jitted scan of vmapped `mjx.step` alone, from the given states, PD targets held."""
+    import jax
+    from mujoco import mjx
+
+    model = mjx.put_model(mj_model)
+    d0 = mjx.make_data(model)
+
+    @jax.jit
+    def run(qpos, qvel):
+        d = jax.vmap(lambda q, v: d0.replace(qpos=q, qvel=v, ctrl=q[7:]))(qpos, qvel)
+        d = jax.lax.scan(lambda d, _: (jax.vmap(mjx.step, (None, 0))(model, d), None), d, None, length=steps)[0]
+        return d.qpos
+
+    jax.block_until_ready(run(state_qpos, state_qvel))
+    t0 = time.time()
+    jax.block_until_ready(run(state_qpos, state_qvel))
+    return batch * steps / (time.time() - t0)
+
+
+def bench(batch: int, steps: int, iterations: int | None = None, ls_iterations: int | None = None,
+          variant: str | None = None) -> dict:
     import jax
     import jax.numpy as jnp
     from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv
     from chatdyn.pedestrian.motion.library import load_default_library
 
     cfg = EnvConfig(episode_steps=10_000, solver_iterations=iterations or 0, ls_iterations=ls_iterations or 0)
-    env = PedestrianEnv(load_default_library(), cfg)
+    env = PedestrianEnv(load_default_library(), cfg, mj_model=variant_model(variant) if variant else None)
     m = env.mj_model
     s2, compile_s, dt = timed_random_rollout(env, batch, steps)
     z = s2.pipeline_state.qpos[:, 2]
     finite = jnp.all(jnp.isfinite(s2.pipeline_state.qpos), axis=1)
-    return {"batch": batch, "steps": steps, "substeps": env.substeps, "iterations": int(m.opt.iterations),
-            "ls_iterations": int(m.opt.ls_iterations), "compile_s": round(compile_s, 1), "run_s": round(dt, 3),
-            "control_steps_per_s": batch * steps / dt, "physics_steps_per_s": batch * steps * env.substeps / dt,
-            "nonfinite_frac": float(1 - finite.mean()), "launched_frac": float((z > 3.0).mean()),
-            "device": str(jax.devices()[0])}
+    row = {"batch": batch, "steps": steps, "substeps": env.substeps, "iterations": int(m.opt.iterations),
+           "ls_iterations": int(m.opt.ls_iterations), "compile_s": round(compile_s, 1), "run_s": round(dt, 3),
+           "control_steps_per_s": batch * steps / dt, "physics_steps_per_s": batch * steps * env.substeps / dt,
+           "nonfinite_frac": float(1 - finite.mean()), "launched_frac": float((z > 3.0).mean()),
+           "device": str(jax.devices()[0])}
+    if variant:
+        row["variant"] = variant
+        row["solver"] = int(m.opt.solver)
+        row["timestep"] = float(m.opt.timestep)
+        # the same model bare, from the bench's final states (a walking mix, some fallen)
+        row["bare_physics_steps_per_s"] = bare_physics_rate(m, s2.pipeline_state.qpos, s2.pipeline_state.qvel,
+                                                            batch, steps * env.substeps)
+    return row
 
 
-def stability(batch: int, steps: int, seed: int = 0, fallen: float = 0.5, perturb: float = 0.3) -> dict:
+def stability(batch: int, steps: int, seed: int = 0, fallen: float = 0.5, perturb: float = 0.3,
+              variant: str | None = None) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -80,7 +183,7 @@ def stability(batch: int, steps: int, seed: int = 0, fallen: float = 0.5, pertur
     from chatdyn.pedestrian.motion.library import load_default_library
 
     cfg = EnvConfig(episode_steps=10_000, max_deviation=1e9, fallen_init_prob=fallen, perturb_init_prob=perturb)
-    env = PedestrianEnv(load_default_library(), cfg)
+    env = PedestrianEnv(load_default_library(), cfg, mj_model=variant_model(variant) if variant else None)
 
     @jax.jit
     def run(key):
@@ -109,7 +212,7 @@ def stability(batch: int, steps: int, seed: int = 0, fallen: float = 0.5, pertur
             "max_pelvis_z": float(zmax.max()), "nonfinite_at_end": int((~finite).sum()),
             "qvel_clipped_step_frac": float(clipped.sum() / (batch * steps)),
             "max_abs_qvel": float(vmax.max()), "wall_s_with_compile": round(time.time() - t0, 1),
-            "device": str(jax.devices()[0])}
+            "device": str(jax.devices()[0]), **({"variant": variant} if variant else {})}
 
 
 def main(argv=None) -> int:
@@ -119,9 +222,15 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", type=int, nargs="+", default=[0], help="solver iterations (0 = the model's)")
     ap.add_argument("--out", default=None)
     ap.add_argument("--stability", action="store_true", help="random full-range actions from fallen starts")
+    ap.add_argument("--variants", nargs="+", default=None, help=f"physics variants: {' '.join(VARIANTS)}")
     args = ap.parse_args(argv)
+    for v in args.variants or []:
+        variant_model(v)  # unknown names fail before anything runs
     if args.stability:
-        runs = [lambda b=b: stability(b, args.steps) for b in args.batches]
+        runs = [lambda b=b, v=v: stability(b, args.steps, variant=v) for v in (args.variants or [None])
+                for b in args.batches]
+    elif args.variants:
+        runs = [lambda b=b, v=v: bench(b, args.steps, variant=v) for v in args.variants for b in args.batches]
     else:
         runs = [lambda b=b, it=it: bench(b, args.steps, iterations=it or None)
                 for it in args.iterations for b in args.batches]
@@ -135,9 +244,9 @@ def run_rows(runs, out: str | None, line=json.dumps) -> list[dict]:
     for run in runs:
         rows.append(run())
         print(line(rows[-1]), flush=True)
-    if out:
-        with open(out, "w") as f:
-            json.dump(rows, f, indent=1)
+        if out:  # after every row, so a run cut short keeps what it measured
+            with open(out, "w") as f:
+                json.dump(rows, f, indent=1)
     return rows
 
 
