@@ -55,8 +55,9 @@ device-wheels: $(STAMP)
 	  --python-version 3.12 --implementation cp -d .whl_pg playground==0.2.0 lxml mediapy tqdm
 	@du -sh .whl .whl_pg
 
-# The motion clips and humanoid models the GPU runs read (CHATDYN_DATA=.pedclips there); never committed.
+# The motion clips the GPU runs read (the motion library's, CHATDYN_DATA=.pedclips there); never committed.
 DATA ?= ../shared/data
-device-data:
-	mkdir -p .pedclips && cp -r $(DATA)/SOURCES.md $(DATA)/humanoid $(DATA)/motions .pedclips/
+device-data: $(STAMP)
+	rm -rf .pedclips && mkdir -p .pedclips
+	cd $(DATA) && cp --parents SOURCES.md $$($(CURDIR)/$(PY) -c 'from chatdyn.pedestrian.motion import library as L; print(*L.DEFAULT_CLIPS, *L.GETUP_CLIPS)') $(CURDIR)/.pedclips/
 	@du -sh .pedclips

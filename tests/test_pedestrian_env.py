@@ -11,7 +11,7 @@ from mujoco import mjx
 from chatdyn.map import data_dir
 from chatdyn.pedestrian import features as Fe
 from chatdyn.pedestrian import humanoid as H
-from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv, body_velocities, random_path
+from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv, body_velocities, physics_model, random_path
 
 HAVE_DATA = (data_dir() / "motions").exists()
 
@@ -34,6 +34,22 @@ def test_model_layout_matches_amp_humanoid():
         shared = mujoco.MjModel.from_xml_path(str(data_dir() / "humanoid/amp_humanoid_mujoco.xml"))
         np.testing.assert_allclose(m.body_pos[2:], shared.body_pos[2:], atol=1e-6)  # link offsets
         np.testing.assert_allclose(m.jnt_range[1:], shared.jnt_range[1:], atol=1e-6)
+
+
+def test_physics_overrides_apply_to_a_copy():
+    base = H.model()
+    damp = int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+    m = physics_model(EnvConfig(solver_iterations=5, ls_iterations=2, timestep=1 / 90, eulerdamp=False))
+    assert (m.opt.iterations, m.opt.ls_iterations) == (5, 2) and abs(m.opt.timestep - 1 / 90) < 1e-9
+    assert m.opt.disableflags & damp
+    # the cached model is untouched, and the defaults change nothing
+    assert base.opt.iterations == 3 and not base.opt.disableflags & damp
+    d = physics_model(EnvConfig())
+    assert (d.opt.iterations, d.opt.ls_iterations, d.opt.timestep, d.opt.disableflags) == (
+        base.opt.iterations, base.opt.ls_iterations, base.opt.timestep, base.opt.disableflags)
+    from chatdyn.pedestrian.native import mj_model_for
+    n = mj_model_for(EnvConfig(timestep=1 / 90))
+    assert abs(n.opt.timestep - 1 / 90) < 1e-9 and n.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
 
 
 def test_body_velocities_match_finite_differences():

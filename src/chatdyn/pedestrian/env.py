@@ -49,8 +49,11 @@ class EnvConfig:
     perturb_init_prob: float = 0.2
     recover_grace_steps: int = 90  # fallen starts get 3 s before falls end an episode
     action_scale: float = 1.0
-    solver_iterations: int = 0  # 0: the model's (assets/humanoid.xml)
+    # physics overrides (0: the model's, assets/humanoid.xml); see physics_model
+    solver_iterations: int = 0
     ls_iterations: int = 0
+    timestep: float = 0.0  # must divide the control period
+    eulerdamp: bool = True  # False: Euler without implicit joint damping (True: as the model has it)
     # qvel clipping after every physics step (0 disables). The reference clips peak at 4.0 m/s root
     # speed, 1.3 m/s upwards, 4.7 rad/s root and 13 rad/s hinge rates; falling 1 m ends at 4.4 m/s.
     max_root_lin_vel: float = 10.0
@@ -156,6 +159,20 @@ def advance_reference_clock(t_ref: jax.Array, path: jax.Array, root_xy: jax.Arra
     return jnp.where(jnp.linalg.norm(point - root_xy, axis=-1) > max_lead, t_ref, nxt)
 
 
+def physics_model(cfg: EnvConfig, base: mujoco.MjModel | None = None) -> mujoco.MjModel:
+    """A copy of our humanoid (or `base`) with the config's physics overrides; both backends use it."""
+    m = copy.copy(base if base is not None else H.model())
+    if cfg.solver_iterations:
+        m.opt.iterations = cfg.solver_iterations
+    if cfg.ls_iterations:
+        m.opt.ls_iterations = cfg.ls_iterations
+    if cfg.timestep:
+        m.opt.timestep = cfg.timestep
+    if not cfg.eulerdamp:
+        m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+    return m
+
+
 def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
     w1, x1, y1, z1 = a
     w2, x2, y2, z2 = b
@@ -166,11 +183,7 @@ def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
 class PedestrianEnv:
     def __init__(self, library: MotionLibrary, config: EnvConfig = EnvConfig(), mj_model=None, path_pool=None):
         self.cfg = config
-        self.mj_model = copy.copy(mj_model if mj_model is not None else H.model())
-        if config.solver_iterations:
-            self.mj_model.opt.iterations = config.solver_iterations
-        if config.ls_iterations:
-            self.mj_model.opt.ls_iterations = config.ls_iterations
+        self.mj_model = physics_model(config, mj_model)
         self.model = mjx.put_model(self.mj_model)
         self.substeps = int(round(1.0 / (config.control_hz * self.mj_model.opt.timestep)))
         if self.substeps < 1 or abs(self.substeps * self.mj_model.opt.timestep * config.control_hz - 1) > 1e-3:
@@ -359,5 +372,5 @@ def make_env(config: EnvConfig = EnvConfig(), library: MotionLibrary | None = No
     return PedestrianEnv(library, config, path_pool=path_pool)
 
 
-__all__ = ["EnvConfig", "State", "PedestrianEnv", "make_env", "random_path", "path_len_of", "body_velocities",
-           "advance_reference_clock"]
+__all__ = ["EnvConfig", "State", "PedestrianEnv", "make_env", "physics_model", "random_path", "path_len_of",
+           "body_velocities", "advance_reference_clock"]
