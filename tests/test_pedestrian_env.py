@@ -39,8 +39,9 @@ def test_model_layout_matches_amp_humanoid():
 def test_physics_overrides_apply_to_a_copy():
     base = H.model()
     damp = int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
-    m = physics_model(EnvConfig(solver_iterations=5, ls_iterations=2, timestep=1 / 90, eulerdamp=False))
+    m = physics_model(EnvConfig(solver="cg", solver_iterations=5, ls_iterations=2, timestep=1 / 90, eulerdamp=False))
     assert (m.opt.iterations, m.opt.ls_iterations) == (5, 2) and abs(m.opt.timestep - 1 / 90) < 1e-9
+    assert m.opt.solver == mujoco.mjtSolver.mjSOL_CG
     assert m.opt.disableflags & damp
     # the cached model is untouched, and the defaults change nothing
     assert base.opt.iterations == 3 and not base.opt.disableflags & damp
@@ -50,6 +51,8 @@ def test_physics_overrides_apply_to_a_copy():
     from chatdyn.pedestrian.native import mj_model_for
     n = mj_model_for(EnvConfig(timestep=1 / 90))
     assert abs(n.opt.timestep - 1 / 90) < 1e-9 and n.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
+    with pytest.raises(ValueError, match="EnvConfig.solver: 'pgs'"):
+        physics_model(EnvConfig(solver="pgs"))
 
 
 def test_body_velocities_match_finite_differences():

@@ -50,6 +50,7 @@ class EnvConfig:
     recover_grace_steps: int = 90  # fallen starts get 3 s before falls end an episode
     action_scale: float = 1.0
     # physics overrides (0: the model's, assets/humanoid.xml); see physics_model
+    solver: str = ""  # "newton" or "cg" ("": the model's, Newton)
     solver_iterations: int = 0
     ls_iterations: int = 0
     timestep: float = 0.0  # must divide the control period
@@ -162,6 +163,11 @@ def advance_reference_clock(t_ref: jax.Array, path: jax.Array, root_xy: jax.Arra
 def physics_model(cfg: EnvConfig, base: mujoco.MjModel | None = None) -> mujoco.MjModel:
     """A copy of our humanoid (or `base`) with the config's physics overrides; both backends use it."""
     m = copy.copy(base if base is not None else H.model())
+    if cfg.solver:
+        solvers = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
+        if cfg.solver not in solvers:
+            raise ValueError(f"EnvConfig.solver: {cfg.solver!r} is not one of {', '.join(solvers)}")
+        m.opt.solver = int(solvers[cfg.solver])
     if cfg.solver_iterations:
         m.opt.iterations = cfg.solver_iterations
     if cfg.ls_iterations:

@@ -60,13 +60,14 @@ class NativeEnv:
 
 def mj_model_for(cfg: EnvConfig) -> mujoco.MjModel:
     """Our humanoid with the env's physics overrides, and C MuJoCo's auto-reset off (see module doc)."""
-    return _mj_model(cfg.solver_iterations, cfg.ls_iterations, cfg.timestep, cfg.eulerdamp)
+    return _mj_model(cfg.solver, cfg.solver_iterations, cfg.ls_iterations, cfg.timestep, cfg.eulerdamp)
 
 
 @lru_cache(maxsize=8)
-def _mj_model(solver_iterations: int, ls_iterations: int, timestep: float, eulerdamp: bool) -> mujoco.MjModel:
-    m = physics_model(EnvConfig(solver_iterations=solver_iterations, ls_iterations=ls_iterations, timestep=timestep,
-                                eulerdamp=eulerdamp))
+def _mj_model(solver: str, solver_iterations: int, ls_iterations: int, timestep: float, eulerdamp: bool
+              ) -> mujoco.MjModel:
+    m = physics_model(EnvConfig(solver=solver, solver_iterations=solver_iterations, ls_iterations=ls_iterations,
+                                timestep=timestep, eulerdamp=eulerdamp))
     m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
     return m
 
