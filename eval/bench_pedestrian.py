@@ -59,20 +59,6 @@ def timed_random_rollout(env, batch: int, steps: int):
     return s2, compile_s, time.time() - t0
 
 
-def _set_opt(**kw):
-    def change(spec):
-        for k, v in kw.items():
-            setattr(spec.option, k, v)
-    return change
-
-
-def _disable(bit_name: str):
-    def change(spec):
-        import mujoco
-        spec.option.disableflags |= int(getattr(mujoco.mjtDisableBit, bit_name))
-    return change
-
-
 def _no_pairs(spec):
     for p in list(spec.pairs):
         spec.delete(p)
@@ -84,46 +70,42 @@ def _no_limits(spec):
             j.limited = 0
 
 
-def _solver(name: str, iterations: int, ls: int):
-    def change(spec):
-        import mujoco
-        spec.option.solver = int(getattr(mujoco.mjtSolver, name))
-        spec.option.iterations = iterations
-        spec.option.ls_iterations = ls
-    return change
-
-
-# name -> changes to our humanoid's MjSpec. "model" is the model as shipped (Newton 3 / ls 4, Euler with implicit
-# damping, 1/120 s, floor contacts + one shin pair). no_limits and no_pair are diagnostics (what those rows cost),
-# not settings to train with.
+# name -> (EnvConfig physics overrides, as a training run would pass them with --env; MjSpec edits). "model" is the
+# model as shipped (Newton 3 / ls 4, Euler with implicit damping, 1/120 s, floor contacts + one shin pair).
+# no_limits and no_pair change the model's structure: diagnostics of what those rows cost, not settings to train with.
 VARIANTS = {
-    "model": [],
-    "newton2": [_set_opt(iterations=2)],
-    "ls2": [_set_opt(ls_iterations=2)],
-    "newton2_ls2": [_set_opt(iterations=2, ls_iterations=2)],
-    "cg4": [_solver("mjSOL_CG", 4, 4)],
-    "cg8": [_solver("mjSOL_CG", 8, 4)],
-    "no_eulerdamp": [_disable("mjDSBL_EULERDAMP")],
-    "no_warmstart": [_disable("mjDSBL_WARMSTART")],
-    "sparse": [_set_opt(jacobian=1)],
-    "dt90": [_set_opt(timestep=1.0 / 90.0)],
-    "dt90_newton2": [_set_opt(timestep=1.0 / 90.0, iterations=2)],
-    "no_pair": [_no_pairs],
-    "no_limits": [_no_limits],
+    "model": ({}, []),
+    "newton2": ({"solver_iterations": 2}, []),
+    "ls2": ({"ls_iterations": 2}, []),
+    "newton2_ls2": ({"solver_iterations": 2, "ls_iterations": 2}, []),
+    "cg4": ({"solver": "cg", "solver_iterations": 4, "ls_iterations": 4}, []),
+    "no_eulerdamp": ({"eulerdamp": False}, []),
+    "dt90": ({"timestep": 1.0 / 90.0}, []),
+    "no_pair": ({}, [_no_pairs]),
+    "no_limits": ({}, [_no_limits]),
 }
 
 
-def variant_model(name: str):
-    """Our humanoid with the named VARIANTS changes applied (through MjSpec, so derived sizes stay consistent)."""
-    import mujoco
-    from chatdyn.pedestrian import humanoid as H
-
+def check_variant(name: str) -> None:
     if name not in VARIANTS:
         raise SystemExit(f"unknown variant {name!r}; known: {', '.join(VARIANTS)}")
-    spec = mujoco.MjSpec.from_file(str(H.MODEL_PATH))
-    for change in VARIANTS[name]:
-        change(spec)
-    return spec.compile()
+
+
+def variant_env(name: str | None, **cfg):
+    """The pedestrian env with the named variant's physics (None: the model's) and the given EnvConfig fields."""
+    import mujoco
+    from chatdyn.pedestrian import humanoid as H
+    from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv
+    from chatdyn.pedestrian.motion.library import load_default_library
+
+    overrides, edits = VARIANTS[name] if name else ({}, [])
+    base = None
+    if edits:  # through MjSpec, so derived sizes stay consistent
+        spec = mujoco.MjSpec.from_file(str(H.MODEL_PATH))
+        for edit in edits:
+            edit(spec)
+        base = spec.compile()
+    return PedestrianEnv(load_default_library(), EnvConfig(**cfg, **overrides), mj_model=base)
 
 
 def bare_physics_rate(mj_model, state_qpos, state_qvel, batch: int, steps: int) -> float:
@@ -150,11 +132,9 @@ def bench(batch: int, steps: int, iterations: int | None = None, ls_iterations: 
           variant: str | None = None) -> dict:
     import jax
     import jax.numpy as jnp
-    from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv
-    from chatdyn.pedestrian.motion.library import load_default_library
 
-    cfg = EnvConfig(episode_steps=10_000, solver_iterations=iterations or 0, ls_iterations=ls_iterations or 0)
-    env = PedestrianEnv(load_default_library(), cfg, mj_model=variant_model(variant) if variant else None)
+    its = {} if variant else {"solver_iterations": iterations or 0, "ls_iterations": ls_iterations or 0}
+    env = variant_env(variant, episode_steps=10_000, **its)
     m = env.mj_model
     s2, compile_s, dt = timed_random_rollout(env, batch, steps)
     z = s2.pipeline_state.qpos[:, 2]
@@ -179,11 +159,9 @@ def stability(batch: int, steps: int, seed: int = 0, fallen: float = 0.5, pertur
     import jax
     import jax.numpy as jnp
     import numpy as np
-    from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv
-    from chatdyn.pedestrian.motion.library import load_default_library
 
-    cfg = EnvConfig(episode_steps=10_000, max_deviation=1e9, fallen_init_prob=fallen, perturb_init_prob=perturb)
-    env = PedestrianEnv(load_default_library(), cfg, mj_model=variant_model(variant) if variant else None)
+    env = variant_env(variant, episode_steps=10_000, max_deviation=1e9, fallen_init_prob=fallen,
+                      perturb_init_prob=perturb)
 
     @jax.jit
     def run(key):
@@ -225,7 +203,7 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", nargs="+", default=None, help=f"physics variants: {' '.join(VARIANTS)}")
     args = ap.parse_args(argv)
     for v in args.variants or []:
-        variant_model(v)  # unknown names fail before anything runs
+        check_variant(v)  # unknown names fail before anything runs
     if args.stability:
         runs = [lambda b=b, v=v: stability(b, args.steps, variant=v) for v in (args.variants or [None])
                 for b in args.batches]

@@ -230,8 +230,8 @@ def main(argv=None) -> int:
     ref_low = ref[ref_speed < LOW_SPEED]
     norm_all, norm_low = (ref - ref.mean(0)) / (ref.std(0) + 1e-6), (ref_low - ref.mean(0)) / (ref.std(0) + 1e-6)
     result = {"command": "python " + " ".join([sys.argv[0]] + list(argv if argv is not None else sys.argv[1:])),
-              "device": str(jax.devices()[0]), "physics": args.backend, "paths": args.paths, "low_paths": low_n, "plan_paths": args.plan_paths, "seconds": args.seconds,
-              "seed": args.seed, "reference": {"windows": int(len(ref)), "low_windows": int(len(ref_low)),
+              "device": str(jax.devices()[0]), "physics": args.backend, "paths": args.paths, "low_paths": low_n,
+              "plan_paths": args.plan_paths, "seconds": args.seconds, "seed": args.seed, "reference": {"windows": int(len(ref)), "low_windows": int(len(ref_low)),
                                                "Div": diversity(norm_all), "l-Div": diversity(norm_low)},
               "methods": {}}
     for name, w in (("ours (PPO + AMP)", args.weights), ("PPO without AMP", args.no_amp_weights),

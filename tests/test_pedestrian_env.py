@@ -207,3 +207,25 @@ def test_reference_clock_waits_for_a_humanoid_that_falls_behind():
     batch = advance_reference_clock(jnp.array([2, 2, 9], jnp.int32), jnp.stack([path] * 3),
                                     jnp.array([[2.0, 0.0], [0.0, 0.0], [9.0, 0.0]]), 2.0)
     assert batch.tolist() == [3, 2, 10]  # clock 10 reads the last point (clipped), as the observation does
+
+
+@pytest.mark.skipif(not HAVE_DATA, reason="needs the shared motion clips")
+def test_bench_variants_build_the_physics_they_name():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "eval"))
+    import bench_pedestrian as B
+
+    base = H.model()
+    cg = B.variant_env("cg4").mj_model
+    assert cg.opt.solver == mujoco.mjtSolver.mjSOL_CG and (cg.opt.iterations, cg.opt.ls_iterations) == (4, 4)
+    dt = B.variant_env("dt90")
+    assert dt.substeps == 3 and dt.mj_model.opt.iterations == base.opt.iterations
+    assert B.variant_env("no_pair").mj_model.npair == 0
+    lim = B.variant_env("no_limits").mj_model
+    assert not lim.jnt_limited[1:].any() and lim.nu == base.nu
+    model = B.variant_env("model").mj_model
+    assert (model.opt.solver, model.opt.iterations, model.npair) == (base.opt.solver, base.opt.iterations, base.npair)
+    with pytest.raises(SystemExit, match="unknown variant 'fast'"):
+        B.check_variant("fast")

@@ -204,6 +204,7 @@ def test_waiting_at_the_light_then_turning_starts_at_the_stop_line_at_rest():
 
 def test_a_pedestrian_walking_back_to_someone_turns_first_instead_of_a_hairpin():
     # the pusher is placed beside the woman and walks back to her: its start faces the way it walks
+    checked = 0
     for text in ("A man pushes a woman.", "A woman taps a man on the back."):
         plan = plan_scene(text, "procedural:intersection", seed=0)
         for a in plan.actors:
@@ -215,3 +216,5 @@ def test_a_pedestrian_walking_back_to_someone_turns_first_instead_of_a_hairpin()
             h = np.arctan2(d[moving, 1], d[moving, 0])
             turn = np.abs(np.angle(np.exp(1j * (h[:5] - tr.heading[0]))))
             assert turn.max() < math.pi / 2, (text, a.id, turn.round(2))
+            checked += 1
+    assert checked >= 2  # the walking pedestrians of both scenes were looked at
