@@ -24,6 +24,13 @@ Any weight file written by `train/train_pedestrian.py --export`, or a training c
   windows. l-FID / l-Div: the same on the low-speed paths against reference windows whose mean root
   speed is below 1 m/s. The reference clips are the training library (walks, runs; clips shorter
   than one window are left out).
+* Foot contact (the physics' quality as a renderer sees it): a foot touches the floor when the lowest
+  corner of its sole box is within 5 mm of it (the contacts' impedance width); foot sliding is the mean horizontal speed of that
+  corner (the one lowest at the first of two frames) over frame pairs in which the foot touches in
+  both, penetration the depth of the lowest corner below the floor over touching frames (mean and
+  99th percentile). Rollout frames count until a path's first fall; the reference clips' feet are
+  placed by MuJoCo forward kinematics of their poses, as a yardstick for sliding (kinematic clips
+  hover over or dip into the floor by a few mm, so their penetration is no physics figure).
 """
 
 from __future__ import annotations
@@ -40,6 +47,8 @@ FPS = 30.0
 WINDOW = 30  # frames (1 s, about one gait cycle)
 STRIDE = 10
 LOW_SPEED = 1.0
+CONTACT_HEIGHT = 0.005  # m: a sole corner this close to the floor touches it (the contacts' solimp width)
+FEET = ("right_foot", "left_foot")
 PAPER_EF = {"paper: ours": 0.124, "paper: PACER": 0.122, "paper: PACER+": 0.128}
 
 
@@ -128,6 +137,76 @@ def path_distance(points: np.ndarray, path: np.ndarray) -> np.ndarray:
     return np.min(np.linalg.norm(points[:, None] - proj, axis=-1), axis=1)
 
 
+def _quat_to_mat(q: np.ndarray) -> np.ndarray:
+    """wxyz quaternions (..., 4) -> rotation matrices (..., 3, 3)."""
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+                     np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+                     np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+
+
+def sole_corners() -> tuple[list[int], np.ndarray]:
+    """Body indices (into humanoid.BODY_NAMES) of the feet and the 8 corners of each foot's box geom in
+    its body frame, (2, 8, 3), read from the model."""
+    from itertools import product
+
+    from chatdyn.pedestrian import humanoid as H
+
+    m = H.model()
+    signs = np.array(list(product((-1.0, 1.0), repeat=3)))
+    corners = []
+    for name in FEET:
+        g = m.geom(name)
+        corners.append(g.pos + (signs * g.size) @ _quat_to_mat(g.quat).T)
+    return [H.BODY_NAMES.index(n) for n in FEET], np.stack(corners)
+
+
+def foot_contact_samples(xpos: np.ndarray, xquat: np.ndarray, ok: np.ndarray) -> dict:
+    """Per-sample foot contact quantities of (N, T, 15, 3) body positions and (N, T, 15, 4) wxyz
+    orientations; ok (N, T): frames to count. Returns "touch" (flags of counted foot-frames), "depth"
+    (m below the floor of touching foot-frames) and "slide" (m/s of touching-in-both frame pairs)."""
+    ids, local = sole_corners()
+    c = xpos[:, :, ids, None, :] + np.einsum("ntfij,fcj->ntfci", _quat_to_mat(xquat[:, :, ids]), local)  # (N,T,2,8,3)
+    low = c[..., 2].argmin(-1)  # (N, T, 2): the lowest corner
+    height = np.take_along_axis(c[..., 2], low[..., None], -1)[..., 0]
+    touch = (height < CONTACT_HEIGHT) & ok[..., None]
+    pair = touch[:, 1:] & touch[:, :-1]
+    idx = low[:, :-1, :, None, None]
+    p0 = np.take_along_axis(c[:, :-1, ..., :2], idx, 3)[..., 0, :]
+    p1 = np.take_along_axis(c[:, 1:, ..., :2], idx, 3)[..., 0, :]
+    slide = np.linalg.norm(p1 - p0, axis=-1) * FPS
+    return {"touch": (height < CONTACT_HEIGHT)[ok[..., None].repeat(2, -1)], "depth": np.maximum(-height, 0.0)[touch],
+            "slide": slide[pair]}
+
+
+def foot_contact_summary(samples: list[dict]) -> dict:
+    """Pooled figures of foot_contact_samples results (see the module doc)."""
+    touch, depth, slide = (np.concatenate([s[k] for s in samples]) for k in ("touch", "depth", "slide"))
+    nan = float("nan")
+    return {"contact_share": float(touch.mean()) if touch.size else nan,
+            "foot_slide": float(slide.mean()) if slide.size else nan,
+            "penetration_mm": 1e3 * float(depth.mean()) if depth.size else nan,
+            "penetration_p99_mm": 1e3 * float(np.percentile(depth, 99)) if depth.size else nan}
+
+
+def reference_foot_contact(library) -> dict:
+    """foot_contact_summary of the clips' own poses (forward kinematics of every frame, per clip)."""
+    import mujoco
+
+    from chatdyn.pedestrian import humanoid as H
+
+    m = H.model()
+    d = mujoco.MjData(m)
+    xpos, xquat = np.empty((library.num_frames, 15, 3)), np.empty((library.num_frames, 15, 4))
+    for i, q in enumerate(library.qpos):
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        xpos[i], xquat[i] = d.xpos[1:], d.xquat[1:]
+    return foot_contact_summary([foot_contact_samples(xpos[None, s:s + n], xquat[None, s:s + n], np.ones((1, n), bool))
+                                 for s, n in zip(library.clip_start, library.clip_len)])
+
+
 def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx") -> tuple[dict, np.ndarray]:
     """Metrics of one policy on one path set, and its kinetic feature windows."""
     import jax
@@ -142,7 +221,9 @@ def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx") -> tupl
     fell = rec["fell"][:, :n].any(axis=1)
     feats = np.asarray([kinetic_features(w) for bp in rec["xpos"][:, :n] for w in windows(bp)])
     finite = bool(np.isfinite(rec["xpos"]).all())
-    return {"E_f": float(ef.mean()), "E_path": float(ep.mean()), "E_f_no_fall": float(ef[~fell].mean()) if (~fell).any()
+    upright = ~np.logical_or.accumulate(rec["fell"][:, :n], axis=1)  # frames before a path's first fall
+    foot = foot_contact_summary([foot_contact_samples(rec["xpos"][:, :n], rec["xquat"][:, :n], upright)])
+    return {"foot": foot, "E_f": float(ef.mean()), "E_path": float(ep.mean()), "E_f_no_fall": float(ef[~fell].mean()) if (~fell).any()
             else float("nan"), "fall_rate": float(fell.mean()), "paths": int(len(paths)), "frames": int(n),
             "finite": finite}, feats
 
@@ -193,6 +274,14 @@ def markdown(result: dict) -> str:
                 pr = r["planner"]
                 lines.append(f"| {name} | {fmt(pr['E_f'])} | {fmt(pr['E_path'])} | {fmt(100 * pr['fall_rate'], 1)} % | "
                              f"{fmt(pr['E_f_no_fall'])} |")
+    lines += ["", "Foot contact (held-out paths, frames before a fall; see the module doc): a sole corner within "
+              f"{100 * CONTACT_HEIGHT:g} cm of the floor touches it:", "",
+              "| Method | feet touching | foot sliding (m/s) ↓ | penetration mean / p99 (mm) ↓ |", "|---|---|---|---|"]
+    for name, f in [("reference clips (kinematic)", ref.get("foot"))] + [(n, r.get("foot")) for n, r in result["methods"].items()
+                                                                      if r is not None]:
+        if f:
+            lines.append(f"| {name} | {fmt(100 * f['contact_share'], 0)} % | {fmt(f['foot_slide'], 3)} | "
+                         f"{fmt(f['penetration_mm'], 1)} / {fmt(f['penetration_p99_mm'], 1)} |")
     lines += ["", "Targets: E_f <= 0.10 m with fall rate <= 2 % over 10 s paths; FID better than both baselines.",
               "Kinetic-feature FID/Div are ours (see eval/pedestrian_eval.py), not comparable to the paper's numbers."]
     for name, r in result["methods"].items():
@@ -226,13 +315,15 @@ def main(argv=None) -> int:
     paths = heldout_paths(args.paths, args.seconds, args.seed)
     low = heldout_paths(low_n, args.seconds, args.seed + 1, max_speed=LOW_SPEED)
     planned = planner_eval_paths(args.plan_paths, args.seconds, args.seed) if args.plan_paths > 0 else None
-    ref, ref_speed = reference_features(load_default_library())
+    library = load_default_library()
+    ref, ref_speed = reference_features(library)
     ref_low = ref[ref_speed < LOW_SPEED]
     norm_all, norm_low = (ref - ref.mean(0)) / (ref.std(0) + 1e-6), (ref_low - ref.mean(0)) / (ref.std(0) + 1e-6)
     result = {"command": "python " + " ".join([sys.argv[0]] + list(argv if argv is not None else sys.argv[1:])),
               "device": str(jax.devices()[0]), "physics": args.backend, "paths": args.paths, "low_paths": low_n,
               "plan_paths": args.plan_paths, "seconds": args.seconds, "seed": args.seed, "reference": {"windows": int(len(ref)), "low_windows": int(len(ref_low)),
-                                               "Div": diversity(norm_all), "l-Div": diversity(norm_low)},
+                                               "Div": diversity(norm_all), "l-Div": diversity(norm_low),
+                                               "foot": reference_foot_contact(library)},
               "methods": {}}
     for name, w in (("ours (PPO + AMP)", args.weights), ("PPO without AMP", args.no_amp_weights),
                     ("AMP, direct PD", args.direct_pd_weights)):

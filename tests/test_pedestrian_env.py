@@ -220,6 +220,8 @@ def test_bench_variants_build_the_physics_they_name():
     base = H.model()
     cg = B.variant_env("cg4").mj_model
     assert cg.opt.solver == mujoco.mjtSolver.mjSOL_CG and (cg.opt.iterations, cg.opt.ls_iterations) == (4, 4)
+    cg_ls = B.variant_env("cg4_ls2").mj_model
+    assert cg_ls.opt.solver == mujoco.mjtSolver.mjSOL_CG and (cg_ls.opt.iterations, cg_ls.opt.ls_iterations) == (4, 2)
     dt = B.variant_env("dt90")
     assert dt.substeps == 3 and dt.mj_model.opt.iterations == base.opt.iterations
     assert B.variant_env("no_pair").mj_model.npair == 0

@@ -144,6 +144,8 @@ def test_pedestrian_eval_tiny(tiny_policy, tmp_path):
     assert ours["E_f"] >= ours["E_path"] - 1e-9 and 0 <= ours["fall_rate"] <= 1
     assert ours["paths"] == 2 and ours["frames"] == 61 and ours["windows"] > 0
     assert res["reference"]["windows"] > 100 and res["reference"]["low_windows"] > 10
+    assert 0 < res["reference"]["foot"]["contact_share"] < 1 and 0 <= ours["foot"]["contact_share"] <= 1
+    assert "foot sliding" in out.with_suffix(".md").read_text()
     planned = ours["planner"]
     assert planned["paths"] == 3 and planned["frames"] == 61 and 0 <= planned["fall_rate"] <= 1
     assert planned["E_f"] >= planned["E_path"] - 1e-9
@@ -171,3 +173,33 @@ def test_eval_metrics_on_known_inputs():
     assert p1.shape == (3, 61, 2) and np.array_equal(p1, pe.heldout_paths(3, 2.0, seed=5))
     low = pe.heldout_paths(8, 4.0, seed=5, max_speed=1.0)
     assert (np.linalg.norm(np.diff(low, axis=1), axis=-1) * 30).max() <= 1.0 + 1e-6
+
+
+def test_foot_contact_on_known_motion():
+    import pedestrian_eval as pe
+    from chatdyn.pedestrian import humanoid as H
+
+    ids, local = pe.sole_corners()
+    sole = -local[0, :, 2].min()  # foot origin height above its sole when flat
+    T = 4
+    xpos = np.zeros((1, T, 15, 3))
+    xquat = np.zeros((1, T, 15, 4))
+    xquat[..., 0] = 1.0
+    r, lft = H.BODY_NAMES.index("right_foot"), H.BODY_NAMES.index("left_foot")
+    xpos[0, :, r, 2] = sole - 0.003  # flat, 3 mm into the floor, sliding 0.01 m a frame along x
+    xpos[0, :, r, 0] = 0.01 * np.arange(T)
+    xpos[0, :, lft, 2] = 0.2  # swinging
+    ok = np.ones((1, T), bool)
+    f = pe.foot_contact_summary([pe.foot_contact_samples(xpos, xquat, ok)])
+    assert ids == [r, lft]
+    assert f["contact_share"] == 0.5
+    np.testing.assert_allclose(f["foot_slide"], 0.01 * pe.FPS, rtol=1e-9)
+    np.testing.assert_allclose([f["penetration_mm"], f["penetration_p99_mm"]], 3.0, rtol=1e-6)
+    ok[0, 2:] = False  # frames after a fall do not count
+    f2 = pe.foot_contact_summary([pe.foot_contact_samples(xpos, xquat, ok)])
+    assert f2["contact_share"] == 0.5 and np.isfinite(f2["foot_slide"])
+    # rolled 90 degrees about x: the sole box stands on its side, its lowest edge 0.045 m (half width) below the origin
+    xquat[0, :, r] = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0]
+    xpos[0, :, r, 2] = 0.045 - 0.001
+    f3 = pe.foot_contact_summary([pe.foot_contact_samples(xpos, xquat, np.ones((1, T), bool))])
+    np.testing.assert_allclose(f3["penetration_mm"], 1.0, rtol=1e-6)
