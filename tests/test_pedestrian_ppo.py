@@ -203,3 +203,47 @@ def test_expert_sampling_clip_gives_every_clip_the_same_share():
     mixed = ppo.expert_window_weights(real, s, "mixed")
     assert np.isclose(mixed.sum(), 1.0) and np.isclose(mixed[fast].sum(), 0.5 * (
         ppo.expert_window_weights(real, s, "frame")[fast].sum() + ppo.expert_window_weights(real, s, "clip")[fast].sum()))
+
+
+@pytest.mark.slow
+def test_warm_start_holds_the_exported_policy_while_critic_and_discriminator_learn(tmp_path):
+    from chatdyn.pedestrian import executor, ppo
+    from chatdyn.rl import normalize
+
+    cfg = dataclasses.replace(ppo.TINY, policy_warmup=2)
+    trainer = ppo.make_train(cfg)
+    src = trainer.init(jax.random.PRNGKey(7))  # stands in for an exported policy
+    stats = normalize.RunningStats(src.obs_stats.count + 100.0, src.obs_stats.mean + 0.5, src.obs_stats.m2 + 100.0)
+    export = executor.as_policy({"policy": src.policy, "obs_stats": normalize.to_stored(stats)}, cfg.env)
+    warm = ppo.warm_start_from(export, cfg)
+    fresh = trainer.init(jax.random.PRNGKey(0))
+    learner, hist = trainer.train(jax.random.PRNGKey(0), ckpt_dir=str(tmp_path), iterations=2, warm_start=warm)
+    assert int(learner.iteration) == 2 and all(np.isfinite(m["value_loss"]) for m in hist)
+    for a, b in zip(jax.tree_util.tree_leaves(src.policy), jax.tree_util.tree_leaves(learner.policy)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # held through the warm-up
+    for part in ("value", "disc"):
+        assert any(not np.allclose(a, b) for a, b in zip(jax.tree_util.tree_leaves(getattr(fresh, part)),
+                                                          jax.tree_util.tree_leaves(getattr(learner, part)))), part
+    assert float(learner.obs_stats.count) > float(stats.count)  # the export's statistics, updated
+    # the next call resumes the checkpoint (the warm start is not applied again) and the policy moves
+    learner2, _ = trainer.train(jax.random.PRNGKey(0), ckpt_dir=str(tmp_path), iterations=1, warm_start=warm)
+    assert int(learner2.iteration) == 3
+    assert any(not np.allclose(a, b) for a, b in zip(jax.tree_util.tree_leaves(src.policy),
+                                                      jax.tree_util.tree_leaves(learner2.policy)))
+
+
+def test_warm_start_refuses_an_export_of_another_layout():
+    from chatdyn.errors import ChatDynError
+    from chatdyn.pedestrian import executor, ppo
+    from chatdyn.rl import normalize
+
+    obs_size, action_size = ppo.sizes_of(ppo.TINY)
+    src = ppo.init_learner(ppo.TINY, jax.random.PRNGKey(0), obs_size, action_size, 4)
+    payload = {"policy": src.policy, "obs_stats": normalize.to_stored(src.obs_stats)}
+    ppo.warm_start_from(executor.as_policy(payload, ppo.TINY.env), ppo.TINY)  # the matching layout is taken
+    wider = dataclasses.replace(ppo.TINY, policy_hidden=(64, 32))
+    with pytest.raises(ChatDynError, match="policy layout differs"):
+        ppo.warm_start_from(executor.as_policy(payload, ppo.TINY.env), wider)
+    other_pd = dataclasses.replace(ppo.TINY.env, pd_offset="pose" if ppo.TINY.env.pd_offset == "range" else "range")
+    with pytest.raises(ChatDynError, match="pd_offset"):
+        ppo.warm_start_from(executor.as_policy(payload, other_pd), ppo.TINY)

@@ -65,6 +65,10 @@ def main(argv=None) -> int:
     ap.add_argument("--export", type=Path, default=None, help="write the policy weights (msgpack) at the end")
     ap.add_argument("--keep", type=int, default=2, help="checkpoints kept in --ckpt")
     ap.add_argument("--from-scratch", action="store_true", help="refuse to run if --ckpt already holds a checkpoint")
+    ap.add_argument("--init-policy", type=Path, default=None,
+                    help="warm start a new run (empty --ckpt) from an exported policy (--export file): its weights "
+                         "and observation statistics; value net and discriminator start fresh, the policy is held "
+                         "for --set policy_warmup=N iterations (default 50 with this option) while they learn")
     ap.add_argument("--devices", type=int, default=None, help="train data parallel on N devices (default: all visible)")
     ap.add_argument("--distributed", action="store_true", help="join a multi-host run (jax.distributed) first")
     args = ap.parse_args(argv)
@@ -107,6 +111,12 @@ def main(argv=None) -> int:
         cfg = apply_overrides(cfg, [*args.set, *(f"env.{item}" for item in args.env)])
     except ValueError as e:
         ap.error(f"--set/--env: {e}")
+    if args.init_policy is not None:
+        if checkpoint.latest_step(args.ckpt) is not None:
+            ap.error(f"--init-policy starts a new run: {args.ckpt} already holds checkpoint "
+                     f"{checkpoint.latest_step(args.ckpt)} (resume it without --init-policy)")
+        if not any(item.startswith("policy_warmup=") for item in args.set):
+            cfg = dataclasses.replace(cfg, policy_warmup=50)
     if args.hierarchy == "high" and args.low_level is None:
         ap.error("--hierarchy high needs --low-level (the weight file a --hierarchy skill run exported)")
     cfg = dataclasses.replace(cfg, hierarchy=args.hierarchy, low_level=str(args.low_level or ""),
@@ -129,12 +139,22 @@ def main(argv=None) -> int:
             logf.write(line + "\n")
             logf.flush()
 
+    warm = None
+    if args.init_policy is not None:
+        from chatdyn.pedestrian import executor
+
+        try:
+            warm = ppo.warm_start_from(executor.load_policy(args.init_policy), cfg)
+        except ChatDynError as e:
+            ap.error(f"--init-policy {args.init_policy}: {e}")
     resumed = checkpoint.latest_step(args.ckpt)
     print(f"config {args.config}: {cfg.num_envs} envs x {cfg.rollout_len} steps, policy {cfg.policy_hidden}, "
           f"value {cfg.value_hidden}, disc {cfg.disc_hidden}, hierarchy {cfg.hierarchy}; {len(devices)} device(s); "
-          + (f"resuming from iteration {resumed}" if resumed is not None else "from scratch"), flush=True)
+          + (f"resuming from iteration {resumed}" if resumed is not None else
+             f"warm start from {args.init_policy} (policy held {cfg.policy_warmup} iterations)" if warm else
+             "from scratch"), flush=True)
     learner, history = trainer.train(jax.random.PRNGKey(cfg.seed), ckpt_dir=str(args.ckpt), minutes=args.minutes,
-                                     iterations=args.iterations, log=log, keep=args.keep)
+                                     iterations=args.iterations, log=log, keep=args.keep, warm_start=warm)
     print(f"done: iteration {int(learner.iteration)} after {time.time() - t0:.0f} s on {jax.devices()[0]}", flush=True)
     if args.export and jax.process_index() == 0:
         from chatdyn.pedestrian import latent

@@ -13,6 +13,8 @@
 #   reference-state starts the same way: "--env init_sampling=clip". "mixed" (either option) draws half of each.
 #   PD action space centred on a standing pose instead of the joint ranges' middles (new runs; session 10's lineage,
 #   train/checkpoints/pedestrian_pose): "--env pd_offset=pose"
+#   Warm start from an export (its checkpoint lost; value net and discriminator fresh, policy held 50 iterations):
+#   CKPT_SRC=/nonexistent TRAIN_ARGS="--init-policy src/chatdyn/pedestrian/weights/policy.msgpack --disc-replay 16 ..." ...
 #   EVAL=1 BENCH=1 ...   # then evaluate the export on the GPU (~1 min) and bench the env (~2 min): budget for them
 # Brings back $OUT/ckpt/ckpt_*.msgpack (~10 MB, copy it to train/checkpoints/pedestrian/), the export
 # $OUT/policy.msgpack (~3 MB) and the learning curve $OUT/pedestrian_train_log.jsonl.

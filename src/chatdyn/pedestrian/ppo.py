@@ -102,6 +102,10 @@ class TrainConfig:
     # default of equal motion weights; iterations 2549-3044 trained with it halved that lag);
     # "mixed" = half of each (not trained yet: meant to give slow walks back some of their share)
     expert_sampling: str = "frame"
+    # iterations from 0 in which the policy is held (its updates and optimiser state left as they are)
+    # while the value net and the discriminator learn: for a run warm-started from an exported policy
+    # (`warm_start_from`), which carries neither, so that a random critic does not steer it at first
+    policy_warmup: int = 0
     checkpoint_every: int = 50
     seed: int = 0
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -208,13 +212,17 @@ class Trainer:
                         extra={"env_steps": int(learner.iteration) * self.config.num_envs * self.config.rollout_len})
 
     def train(self, key: jax.Array | None = None, ckpt_dir: str | None = None, minutes: float | None = None,
-              iterations: int | None = None, log: Callable[[dict], None] | None = None, keep: int = 2):
+              iterations: int | None = None, log: Callable[[dict], None] | None = None, keep: int = 2,
+              warm_start: Callable[["Learner"], "Learner"] | None = None):
+        """warm_start: applied to the fresh learner when ckpt_dir holds no checkpoint (see warm_start_from)."""
         cfg = self.config
         key = jax.random.PRNGKey(cfg.seed) if key is None else key
         learner = self.init(key)
         if ckpt_dir and checkpoint.latest_step(ckpt_dir) is not None:
             learner, _, _, _ = checkpoint.restore(ckpt_dir, learner)
             learner = jax.tree_util.tree_map(jnp.asarray, learner)
+        elif warm_start is not None:
+            learner = warm_start(learner)
         k_env = jax.random.fold_in(learner.key, int(learner.iteration))
         env_state, hist = self.init_envs(k_env)
         learner = par.replicate(learner, self.mesh)
@@ -325,6 +333,36 @@ def init_learner(cfg: TrainConfig, key: jax.Array, obs_size: int, action_size: i
     learner = Learner(pp, vp, dp, tx_p.init(pp), tx_v.init(vp), tx_d.init(dp), normalize.init(obs_size),
                       kn, jnp.zeros((), jnp.int32))
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x).astype(jnp.asarray(x).dtype), learner)
+
+
+def warm_start_from(policy, cfg: TrainConfig) -> Callable[[Learner], Learner]:
+    """A `Trainer.train` warm start that puts an exported policy (executor.Policy: weights and
+    observation statistics) into a fresh learner; value net and discriminator start fresh (hold the
+    policy for `cfg.policy_warmup` iterations while they learn). The export must have this config's
+    policy layout, action meaning (pd_offset, control_hz) and observed path (traj_points, traj_stride)."""
+    if cfg.hierarchy != "direct" or policy.low is not None:
+        raise ChatDynError("warm start: only direct-PD policies (hierarchy 'direct') can be warm-started")
+    for f in ("pd_offset", "traj_points", "traj_stride", "control_hz"):
+        if getattr(policy.env_config, f) != getattr(cfg.env, f):
+            raise ChatDynError(f"warm start: the export has env {f}={getattr(policy.env_config, f)!r}, this run "
+                               f"{getattr(cfg.env, f)!r}")
+
+    new = jax.tree_util.tree_map(jnp.asarray, policy.params)
+    obs_size, action_size = sizes_of(cfg)
+    want = jax.eval_shape(lambda k: init_learner(cfg, k, obs_size, action_size, 1).policy, jax.random.PRNGKey(0))
+    if jax.tree_util.tree_structure(new) != jax.tree_util.tree_structure(want) or any(
+            a.shape != b.shape for a, b in zip(jax.tree.leaves(new), jax.tree.leaves(want))):
+        raise ChatDynError(f"warm start: the export's policy layout differs from this config's (policy_hidden "
+                           f"{cfg.policy_hidden}, {obs_size} observations -> {action_size} actions)")
+    stats = jax.tree_util.tree_map(jnp.asarray, normalize.from_stored(policy.obs_stats))
+    if stats.mean.shape != (obs_size,):
+        raise ChatDynError(f"warm start: the export's observation statistics have shape {stats.mean.shape}, "
+                           f"this env observes {obs_size} values")
+    tx_p = _nets(cfg, action_size)[3]
+
+    def apply(learner: Learner) -> Learner:
+        return dataclasses.replace(learner, policy=new, opt_policy=tx_p.init(new), obs_stats=stats)
+    return apply
 
 
 def config_from_dict(d: dict) -> TrainConfig:
@@ -512,6 +550,10 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
                 (loss, pm), (gp, gv) = par.psum(jax.value_and_grad(ppo_loss, argnums=(0, 1), has_aux=True)(
                     l.policy, l.value, l.obs_stats, batch, minibatch_norm(batch)))
                 up, op = tx_p.update(gp, l.opt_policy, l.policy)
+                if cfg.policy_warmup > 0:  # held: no step, and Adam's moments do not see the warm-up's gradients
+                    move = l.iteration >= cfg.policy_warmup
+                    up = jax.tree_util.tree_map(lambda u: jnp.where(move, u, jnp.zeros_like(u)), up)
+                    op = jax.tree_util.tree_map(lambda new, old: jnp.where(move, new, old), op, l.opt_policy)
                 uv, ov = tx_v.update(gv, l.opt_value, l.value)
                 l = dataclasses.replace(l, policy=optax.apply_updates(l.policy, up), opt_policy=op,
                                         value=optax.apply_updates(l.value, uv), opt_value=ov)
