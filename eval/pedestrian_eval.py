@@ -139,11 +139,9 @@ def path_distance(points: np.ndarray, path: np.ndarray) -> np.ndarray:
 
 def _quat_to_mat(q: np.ndarray) -> np.ndarray:
     """wxyz quaternions (..., 4) -> rotation matrices (..., 3, 3)."""
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-                     np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-                     np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat(q.reshape(-1, 4), scalar_first=True).as_matrix().reshape(*q.shape[:-1], 3, 3)
 
 
 def sole_corners() -> tuple[list[int], np.ndarray]:

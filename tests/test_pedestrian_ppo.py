@@ -247,3 +247,16 @@ def test_warm_start_refuses_an_export_of_another_layout():
     other_pd = dataclasses.replace(ppo.TINY.env, pd_offset="pose" if ppo.TINY.env.pd_offset == "range" else "range")
     with pytest.raises(ChatDynError, match="pd_offset"):
         ppo.warm_start_from(executor.as_policy(payload, other_pd), ppo.TINY)
+
+
+def test_init_policy_refuses_a_run_that_already_has_a_checkpoint(tmp_path, capsys):
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("train_pedestrian", Path(__file__).parents[1] / "train" / "train_pedestrian.py")
+    tp = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tp)
+    (tmp_path / "ckpt_000000003.msgpack").write_bytes(b"")
+    with pytest.raises(SystemExit):
+        tp.main(["--config", "tiny", "--ckpt", str(tmp_path), "--iterations", "1", "--init-policy", str(tmp_path / "p")])
+    assert "already holds checkpoint 3" in capsys.readouterr().err

@@ -107,6 +107,8 @@ def main(argv=None) -> int:
         if args.plan_paths < 0:
             ap.error("--plan-paths must be >= 0")
         cfg = dataclasses.replace(cfg, plan_paths=args.plan_paths)
+    if args.init_policy is not None:
+        cfg = dataclasses.replace(cfg, policy_warmup=50)  # the default hold; --set policy_warmup=N overrides it
     try:
         cfg = apply_overrides(cfg, [*args.set, *(f"env.{item}" for item in args.env)])
     except ValueError as e:
@@ -115,8 +117,6 @@ def main(argv=None) -> int:
         if checkpoint.latest_step(args.ckpt) is not None:
             ap.error(f"--init-policy starts a new run: {args.ckpt} already holds checkpoint "
                      f"{checkpoint.latest_step(args.ckpt)} (resume it without --init-policy)")
-        if not any(item.startswith("policy_warmup=") for item in args.set):
-            cfg = dataclasses.replace(cfg, policy_warmup=50)
     if args.hierarchy == "high" and args.low_level is None:
         ap.error("--hierarchy high needs --low-level (the weight file a --hierarchy skill run exported)")
     cfg = dataclasses.replace(cfg, hierarchy=args.hierarchy, low_level=str(args.low_level or ""),

@@ -160,6 +160,9 @@ def advance_reference_clock(t_ref: jax.Array, path: jax.Array, root_xy: jax.Arra
     return jnp.where(jnp.linalg.norm(point - root_xy, axis=-1) > max_lead, t_ref, nxt)
 
 
+PHYSICS_FIELDS = ("solver", "solver_iterations", "ls_iterations", "timestep", "eulerdamp")  # what physics_model reads
+
+
 def physics_model(cfg: EnvConfig, base: mujoco.MjModel | None = None) -> mujoco.MjModel:
     """A copy of our humanoid (or `base`) with the config's physics overrides; both backends use it."""
     m = copy.copy(base if base is not None else H.model())
@@ -378,5 +381,5 @@ def make_env(config: EnvConfig = EnvConfig(), library: MotionLibrary | None = No
     return PedestrianEnv(library, config, path_pool=path_pool)
 
 
-__all__ = ["EnvConfig", "State", "PedestrianEnv", "make_env", "physics_model", "random_path", "path_len_of",
-           "body_velocities", "advance_reference_clock"]
+__all__ = ["EnvConfig", "State", "PedestrianEnv", "make_env", "PHYSICS_FIELDS", "physics_model", "random_path",
+           "path_len_of", "body_velocities", "advance_reference_clock"]

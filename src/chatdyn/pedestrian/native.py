@@ -35,7 +35,8 @@ import numpy as np
 from chatdyn.errors import ChatDynError, PlanError
 from chatdyn.pedestrian import features as Fe
 from chatdyn.pedestrian import humanoid as H
-from chatdyn.pedestrian.env import EnvConfig, advance_reference_clock, body_velocities, physics_model, start_is_at_rest
+from chatdyn.pedestrian.env import (PHYSICS_FIELDS, EnvConfig, advance_reference_clock, body_velocities, physics_model,
+                                   start_is_at_rest)
 
 _BAD_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
                  mujoco.mjtWarning.mjWARN_BADQACC)
@@ -60,14 +61,12 @@ class NativeEnv:
 
 def mj_model_for(cfg: EnvConfig) -> mujoco.MjModel:
     """Our humanoid with the env's physics overrides, and C MuJoCo's auto-reset off (see module doc)."""
-    return _mj_model(cfg.solver, cfg.solver_iterations, cfg.ls_iterations, cfg.timestep, cfg.eulerdamp)
+    return _mj_model(tuple(getattr(cfg, f) for f in PHYSICS_FIELDS))
 
 
 @lru_cache(maxsize=8)
-def _mj_model(solver: str, solver_iterations: int, ls_iterations: int, timestep: float, eulerdamp: bool
-              ) -> mujoco.MjModel:
-    m = physics_model(EnvConfig(solver=solver, solver_iterations=solver_iterations, ls_iterations=ls_iterations,
-                                timestep=timestep, eulerdamp=eulerdamp))
+def _mj_model(physics: tuple) -> mujoco.MjModel:
+    m = physics_model(EnvConfig(**dict(zip(PHYSICS_FIELDS, physics))))
     m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
     return m
 
