@@ -50,6 +50,7 @@ LOW_SPEED = 1.0
 CONTACT_HEIGHT = 0.005  # m: a sole corner this close to the floor touches it (the contacts' solimp width)
 FEET = ("right_foot", "left_foot")
 PAPER_EF = {"paper: ours": 0.124, "paper: PACER": 0.122, "paper: PACER+": 0.128}
+SPEED_BINS = (0.0, 1.0, 1.5, 2.0, 2.5, float("inf"))  # m/s of a path's mean speed: where falls and lag come from
 
 
 def heldout_paths(n: int, seconds: float, seed: int, max_speed: float | None = None) -> np.ndarray:
@@ -125,6 +126,17 @@ def diversity(f: np.ndarray, pairs: int = 2000, seed: int = 0) -> float:
     i, j = rng.integers(0, len(f), pairs), rng.integers(0, len(f), pairs)
     keep = i != j
     return float(np.mean(np.linalg.norm(f[i[keep]] - f[j[keep]], axis=1)))
+
+
+def by_speed(paths: np.ndarray, ef: np.ndarray, fell: np.ndarray) -> list[dict]:
+    """Paths, falls and E_f per bin of the path's mean speed (SPEED_BINS); empty bins are kept, with E_f None."""
+    mean_speed = np.linalg.norm(np.diff(paths, axis=1), axis=-1).mean(axis=1) * FPS
+    rows = []
+    for lo, hi in zip(SPEED_BINS[:-1], SPEED_BINS[1:]):
+        m = (mean_speed >= lo) & (mean_speed < hi)
+        rows.append({"lo": lo, "hi": hi, "paths": int(m.sum()), "falls": int(fell[m].sum()),
+                     "E_f": float(ef[m].mean()) if m.any() else None})
+    return rows
 
 
 def path_distance(points: np.ndarray, path: np.ndarray) -> np.ndarray:
@@ -223,7 +235,7 @@ def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx") -> tupl
     foot = foot_contact_summary([foot_contact_samples(rec["xpos"][:, :n], rec["xquat"][:, :n], upright)])
     return {"foot": foot, "E_f": float(ef.mean()), "E_path": float(ep.mean()), "E_f_no_fall": float(ef[~fell].mean()) if (~fell).any()
             else float("nan"), "fall_rate": float(fell.mean()), "paths": int(len(paths)), "frames": int(n),
-            "finite": finite}, feats
+            "finite": finite, "by_speed": by_speed(paths, ef, fell)}, feats
 
 
 def realism(feats: np.ndarray, ref: np.ndarray) -> dict:
@@ -280,12 +292,23 @@ def markdown(result: dict) -> str:
         if f:
             lines.append(f"| {name} | {fmt(100 * f['contact_share'], 0)} % | {fmt(f['foot_slide'], 3)} | "
                          f"{fmt(f['penetration_mm'], 1)} / {fmt(f['penetration_p99_mm'], 1)} |")
+    lines += ["", "Held-out paths by their mean speed (falls / paths, E_f in m):", "",
+              "| Method | " + " | ".join(f"{b['lo']:g}-{b['hi']:g} m/s" if np.isfinite(b["hi"]) else f">= {b['lo']:g} m/s"
+                                         for b in _bins(result)) + " |",
+              "|---|" + "---|" * len(_bins(result))]
+    for name, r in result["methods"].items():
+        if r is not None and r.get("by_speed"):
+            lines.append(f"| {name} | " + " | ".join(f"{b['falls']} / {b['paths']}, {fmt(b['E_f'])}" for b in r["by_speed"]) + " |")
     lines += ["", "Targets: E_f <= 0.10 m with fall rate <= 2 % over 10 s paths; FID better than both baselines.",
               "Kinetic-feature FID/Div are ours (see eval/pedestrian_eval.py), not comparable to the paper's numbers."]
     for name, r in result["methods"].items():
         if r is not None and r.get("meta"):
             lines.append(f"- {name} ({r.get('control', 'direct PD targets')}): {r['meta']}")
     return "\n".join(lines) + "\n"
+
+
+def _bins(result: dict) -> list[dict]:
+    return next((r["by_speed"] for r in result["methods"].values() if r is not None and r.get("by_speed")), [])
 
 
 def main(argv=None) -> int:

@@ -146,11 +146,13 @@ def test_pedestrian_eval_tiny(tiny_policy, tmp_path):
     assert res["reference"]["windows"] > 100 and res["reference"]["low_windows"] > 10
     assert 0 < res["reference"]["foot"]["contact_share"] < 1 and 0 <= ours["foot"]["contact_share"] <= 1
     assert "foot sliding" in out.with_suffix(".md").read_text()
+    assert sum(r["paths"] for r in ours["by_speed"]) == 2
+    assert sum(r["falls"] for r in ours["by_speed"]) == round(2 * ours["fall_rate"])
     planned = ours["planner"]
     assert planned["paths"] == 3 and planned["frames"] == 61 and 0 <= planned["fall_rate"] <= 1
     assert planned["E_f"] >= planned["E_path"] - 1e-9
     md = out.with_suffix(".md").read_text()
-    assert "| Method | E_f (m)" in md and "not trained" in md and "Planner's pedestrian paths: 3" in md
+    assert "| Method | E_f (m)" in md and "not trained" in md and "by their mean speed" in md and "Planner's pedestrian paths: 3" in md
 
 
 def test_eval_metrics_on_known_inputs():
@@ -173,6 +175,13 @@ def test_eval_metrics_on_known_inputs():
     assert p1.shape == (3, 61, 2) and np.array_equal(p1, pe.heldout_paths(3, 2.0, seed=5))
     low = pe.heldout_paths(8, 4.0, seed=5, max_speed=1.0)
     assert (np.linalg.norm(np.diff(low, axis=1), axis=-1) * 30).max() <= 1.0 + 1e-6
+    # by_speed: a path at 0.6 m/s and two at 1.8 m/s (one fell), bins by mean speed
+    t = np.arange(31)[:, None] / 30.0
+    paths = np.stack([np.hstack([0.6 * t, 0 * t]), np.hstack([1.8 * t, 0 * t]), np.hstack([0 * t, 1.8 * t])])
+    rows = pe.by_speed(paths, np.array([[0.1] * 31, [0.2] * 31, [0.4] * 31]), np.array([False, True, False]))
+    assert [(r["lo"], r["paths"], r["falls"]) for r in rows] == [(0.0, 1, 0), (1.0, 0, 0), (1.5, 2, 1), (2.0, 0, 0),
+                                                                 (2.5, 0, 0)]
+    assert rows[0]["E_f"] == pytest.approx(0.1) and rows[2]["E_f"] == pytest.approx(0.3) and rows[1]["E_f"] is None
 
 
 def test_foot_contact_on_known_motion():
