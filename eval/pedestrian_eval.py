@@ -293,9 +293,9 @@ def markdown(result: dict) -> str:
             lines.append(f"| {name} | {fmt(100 * f['contact_share'], 0)} % | {fmt(f['foot_slide'], 3)} | "
                          f"{fmt(f['penetration_mm'], 1)} / {fmt(f['penetration_p99_mm'], 1)} |")
     lines += ["", "Held-out paths by their mean speed (falls / paths, E_f in m):", "",
-              "| Method | " + " | ".join(f"{b['lo']:g}-{b['hi']:g} m/s" if np.isfinite(b["hi"]) else f">= {b['lo']:g} m/s"
-                                         for b in _bins(result)) + " |",
-              "|---|" + "---|" * len(_bins(result))]
+              "| Method | " + " | ".join(f"{lo:g}-{hi:g} m/s" if np.isfinite(hi) else f">= {lo:g} m/s"
+                                         for lo, hi in zip(SPEED_BINS[:-1], SPEED_BINS[1:])) + " |",
+              "|---|" + "---|" * (len(SPEED_BINS) - 1)]
     for name, r in result["methods"].items():
         if r is not None and r.get("by_speed"):
             lines.append(f"| {name} | " + " | ".join(f"{b['falls']} / {b['paths']}, {fmt(b['E_f'])}" for b in r["by_speed"]) + " |")
@@ -305,10 +305,6 @@ def markdown(result: dict) -> str:
         if r is not None and r.get("meta"):
             lines.append(f"- {name} ({r.get('control', 'direct PD targets')}): {r['meta']}")
     return "\n".join(lines) + "\n"
-
-
-def _bins(result: dict) -> list[dict]:
-    return next((r["by_speed"] for r in result["methods"].values() if r is not None and r.get("by_speed")), [])
 
 
 def main(argv=None) -> int:
