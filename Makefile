@@ -60,4 +60,6 @@ DATA ?= ../shared/data
 device-data: $(STAMP)
 	rm -rf .pedclips && mkdir -p .pedclips
 	cd $(DATA) && cp --parents SOURCES.md $$($(CURDIR)/$(PY) -c 'from chatdyn.pedestrian.motion import library as L; print(*L.DEFAULT_CLIPS, *L.GETUP_CLIPS)') $(CURDIR)/.pedclips/
+	@# the DeepMimic JSON clips without their padding spaces (same numbers, ~half the bytes: the device call's 64 MiB)
+	chmod -R u+w .pedclips && $(PY) -c 'import json, pathlib; [p.write_text(json.dumps(json.loads(p.read_text()), separators=(",", ":"))) for p in pathlib.Path(".pedclips").rglob("*.txt")]'
 	@du -sh .pedclips

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -145,7 +146,7 @@ def bench(batch: int, steps: int, iterations: int | None = None, ls_iterations: 
            "ls_iterations": int(m.opt.ls_iterations), "compile_s": round(compile_s, 1), "run_s": round(dt, 3),
            "control_steps_per_s": batch * steps / dt, "physics_steps_per_s": batch * steps * env.substeps / dt,
            "nonfinite_frac": float(1 - finite.mean()), "launched_frac": float((z > 3.0).mean()),
-           "device": str(jax.devices()[0])}
+           "device": str(jax.devices()[0]), "xla_flags": os.environ.get("XLA_FLAGS", "")}
     if variant:
         row["variant"] = variant
         row["solver"] = int(m.opt.solver)

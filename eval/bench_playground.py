@@ -14,6 +14,7 @@ bench_pedestrian.py to compare.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -35,7 +36,8 @@ def bench(batch: int, steps: int, env_name: str = "HumanoidWalk", impl: str = "j
             "action_size": int(env.action_size), "ctrl_dt": float(env.dt), "sim_dt": float(env.sim_dt),
             "compile_s": round(compile_s, 1), "run_s": round(dt, 3),
             "env_steps_per_s": batch * steps / dt, "physics_steps_per_s": batch * steps * substeps / dt,
-            "nonfinite_frac": float(1.0 - jnp.mean(finite)), "device": str(jax.devices()[0])}
+            "nonfinite_frac": float(1.0 - jnp.mean(finite)), "device": str(jax.devices()[0]),
+            "xla_flags": os.environ.get("XLA_FLAGS", "")}
 
 
 def main(argv=None) -> int:
