@@ -86,6 +86,25 @@ def test_high_level_env_acts_through_the_frozen_low_level():
         latent.HighLevelEnv(FakeBase(), dataclasses.replace(low, action_size=12))
 
 
+def test_high_level_refuses_an_env_unlike_its_low_levels_skill_run():
+    from chatdyn.pedestrian.env import EnvConfig
+
+    params = {"mlp": make_mlp((16,), NJ).init(jax.random.PRNGKey(0), jnp.zeros((1, Fe.PROPRIO_SIZE + 4)))}
+    stats = normalize.init(Fe.PROPRIO_SIZE + 4)
+    trained = dataclasses.asdict(EnvConfig(pd_offset="pose", solver="cg", solver_iterations=3))
+    low = latent.LowLevel(params, stats, (16,), 4, NJ, env=trained)
+    latent.check_low_level_env(low, EnvConfig(pd_offset="pose", solver="cg", solver_iterations=3), "low.msgpack")
+    with pytest.raises(ChatDynError) as e:
+        latent.check_low_level_env(low, EnvConfig(), "low.msgpack")
+    msg = str(e.value)
+    assert "pd_offset='pose'" in msg and "solver='cg'" in msg and "solver_iterations=3" in msg
+    assert "--env pd_offset=pose --env solver=cg --env solver_iterations=3" in msg and "timestep" not in msg
+    # fields that do not change what a latent does (the path task's) may differ
+    latent.check_low_level_env(low, EnvConfig(pd_offset="pose", solver="cg", solver_iterations=3, max_deviation=9.0), "x")
+    # a file from before the env was recorded is taken as it is
+    latent.check_low_level_env(dataclasses.replace(low, env=None), EnvConfig(), "old.msgpack")
+
+
 def test_encoder_objective_rewards_revealed_latents_and_learns():
     disc = amp.make_discriminator((32,), outputs=1 + 3)
     x = jax.random.normal(jax.random.PRNGKey(0), (64, 10))
@@ -127,6 +146,10 @@ def test_skill_then_high_level_train_export_and_execute(tmp_path):
     with pytest.raises(ChatDynError, match="low-level skill controller"):
         executor.load_policy(low_file)
 
+    assert latent.load_low_level(low_file).env["pd_offset"] == "range"  # the skill run's env rides in its export
+    with pytest.raises(SystemExit):  # a high level with another action meaning than its low level's
+        tp.main(["--config", "tiny", "--hierarchy", "high", "--low-level", str(low_file), "--latent-dim", "4",
+                 "--env", "pd_offset=pose", "--ckpt", str(tmp_path / "ck_bad"), "--iterations", "1"])
     assert tp.main(["--config", "tiny", "--hierarchy", "high", "--low-level", str(low_file), "--latent-dim", "4",
                     "--ckpt", str(tmp_path / "ck_high"), "--iterations", "1", "--export", str(high_file)]) == 0
     # the high level is scored by the skill stage's discriminator and leaves it untouched

@@ -3,10 +3,13 @@
 #   RESUME=1 bash eval/results/pedestrian_gpu_run.sh 8   # continue from train/checkpoints/pedestrian (git-ignored:
 #                                                        # also carry train/checkpoints)
 #   TRAIN_ARGS="--task-warmup 150" ...  # extra train_pedestrian.py options
-#   Hierarchical control (two stages; copy each stage's $OUT/ckpt to its own train/checkpoints/ folder):
-#   TRAIN_ARGS="--hierarchy skill" bash eval/results/pedestrian_gpu_run.sh 8                  # low level
-#   RESUME=1 CKPT_SRC=train/checkpoints/pedestrian_low TRAIN_ARGS="--hierarchy skill" ... 8    # continue it
-#   TRAIN_ARGS="--hierarchy high --low-level train/checkpoints/pedestrian_low/low.msgpack" EVAL=1 ... 8
+#   Hierarchical control (two stages; each stage's $OUT/ckpt goes to its own train/checkpoints/ folder). The skill
+#   lineage of session 14 trains in CG 3 physics (--env solver=cg --env solver_iterations=3) from a standing-pose PD
+#   offset; continue it with the same options (a resumed run keeps its checkpoint's config):
+#   RESUME=1 CKPT_SRC=train/checkpoints/pedestrian_skill_cg TRAIN_ARGS="--hierarchy skill --disc-replay 16 --env init_sampling=clip
+#     --set expert_sampling=mixed --env pd_offset=pose --env solver=cg --env solver_iterations=3" ... 7.4
+#   then the high level over its export ($OUT/policy.msgpack of a skill call, copied to LOW):
+#   TRAIN_ARGS="--hierarchy high --low-level LOW --env pd_offset=pose --env solver=cg --env solver_iterations=3" EVAL=1 ... 8
 #   Baselines: TRAIN_ARGS="--no-amp" (PPO without AMP); no TRAIN_ARGS = plain AMP with direct PD targets.
 #   Against discriminator dominance: add "--disc-replay 16" (AMP replay of past policy windows).
 #   Expert windows drawn per clip instead of per frame (runs as likely as the long walks): "--set expert_sampling=clip";
@@ -16,7 +19,11 @@
 #   Warm start from an export (its checkpoint lost; value net and discriminator fresh, policy held 50 iterations):
 #   CKPT_SRC=/nonexistent TRAIN_ARGS="--init-policy src/chatdyn/pedestrian/weights/policy.msgpack --disc-replay 16 ..." ...
 #   EVAL=1 BENCH=1 ...   # then evaluate the export on the GPU (~1 min) and bench the env (~2 min): budget for them
-# Brings back $OUT/ckpt/ckpt_*.msgpack (~10 MB, copy it to train/checkpoints/pedestrian/), the export
+# A call sends the working tree plus carry, 64 MiB in all: tracked ~18 MiB + one ~10 MiB lineage checkpoint + .whl 23 MiB +
+# .pedclips 5.5 MiB. So the tree keeps one lineage's checkpoint (committed with git add -f); the others are in git history
+# (restore: git show REV:PATH > PATH, see pedestrian_runs.md) and a call that also carries .whl_pg (12.6 MiB) moves the
+# tree's checkpoint aside first.
+# Brings back $OUT/ckpt/ckpt_*.msgpack (~10 MB, copy it to its train/checkpoints/ folder), the export
 # $OUT/policy.msgpack (~3 MB) and the learning curve $OUT/pedestrian_train_log.jsonl.
 set -o pipefail
 MIN=${1:-3.4}

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 
 from chatdyn.errors import ChatDynError
 from chatdyn.pedestrian import features as Fe
+from chatdyn.pedestrian.env import PHYSICS_FIELDS
 from chatdyn.rl import normalize
 from chatdyn.rl.networks import make_mlp
 
@@ -64,6 +65,7 @@ class LowLevel:
     latent_dim: int
     action_size: int
     disc: Any = None  # the skill stage's discriminator + encoder params (the high level's style critic)
+    env: dict | None = None  # the skill run's EnvConfig fields (None: a file that does not record them)
 
     def net(self):
         return make_mlp(self.hidden, self.action_size, act="relu", out_scale=0.01)
@@ -137,6 +139,22 @@ def skill_base_config(env_cfg):
     return dataclasses.replace(env_cfg, max_deviation=1e9)
 
 
+# What a latent means depends on these: the PD targets' offset and rate, and the physics the skills were learned in.
+LOW_LEVEL_ENV_FIELDS = ("pd_offset", "control_hz", *PHYSICS_FIELDS)
+
+
+def check_low_level_env(low: LowLevel, env_cfg, where: str) -> None:
+    """Refuse a high-level env whose action meaning or physics differs from its low level's skill run."""
+    if low.env is None:
+        return
+    diff = [f for f in LOW_LEVEL_ENV_FIELDS if f in low.env and low.env[f] != getattr(env_cfg, f)]
+    if diff:
+        raise ChatDynError(f"{where}: its skills were trained with env "
+                           + ", ".join(f"{f}={low.env[f]!r}" for f in diff) + "; this run has "
+                           + ", ".join(f"{f}={getattr(env_cfg, f)!r}" for f in diff)
+                           + " (pass " + " ".join(f"--env {f}={low.env[f]}" for f in diff) + ")")
+
+
 def load_low_level(path: str | Path) -> LowLevel:
     """A low-level weight file written by `train_pedestrian.py --hierarchy skill --export`."""
     from chatdyn.rl import checkpoint
@@ -148,7 +166,7 @@ def load_low_level(path: str | Path) -> LowLevel:
     cfg = meta.get("config") or {}
     if cfg.get("hierarchy") != "skill" or "policy" not in raw or "obs_stats" not in raw:
         raise ChatDynError(f"{path}: not a low-level skill controller (train one with --hierarchy skill)")
-    return low_level_from(raw, cfg.get("latent_dim"), str(path))
+    return dataclasses.replace(low_level_from(raw, cfg.get("latent_dim"), str(path)), env=cfg.get("env"))
 
 
 def low_level_from(raw: dict, latent_dim: int | None, where: str) -> LowLevel:
@@ -171,4 +189,5 @@ def low_level_payload(low: LowLevel) -> dict:
 
 
 __all__ = ["HIERARCHIES", "unit", "sample_z", "low_obs", "LowLevel", "compose_action", "SkillEnv", "HighLevelEnv",
-           "skill_base_config", "load_low_level", "low_level_from", "low_level_payload"]
+           "skill_base_config", "LOW_LEVEL_ENV_FIELDS", "check_low_level_env", "load_low_level", "low_level_from",
+           "low_level_payload"]

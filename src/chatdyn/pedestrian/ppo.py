@@ -309,6 +309,7 @@ def make_env_for(cfg: TrainConfig):
         low = latent.load_low_level(cfg.low_level)
         if low.latent_dim != cfg.latent_dim:
             raise ChatDynError(f"{cfg.low_level}: latent_dim {low.latent_dim}, the config says {cfg.latent_dim}")
+        latent.check_low_level_env(low, cfg.env, cfg.low_level)
         return latent.HighLevelEnv(make_env(cfg.env, path_pool=_path_pool(cfg)), low)
     return make_env(cfg.env, path_pool=_path_pool(cfg))
 
