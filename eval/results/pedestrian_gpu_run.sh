@@ -1,7 +1,7 @@
 # One GPU call (device `run` tool, carry .whl and .pedclips): pedestrian PPO + AMP, full config.
 #   bash eval/results/pedestrian_gpu_run.sh 3.4          # from scratch, 3.4 min of training
 #   RESUME=1 bash eval/results/pedestrian_gpu_run.sh 8   # continue from train/checkpoints/pedestrian (git-ignored:
-#                                                        # also carry train/checkpoints)
+#                                                        # commit the checkpoint with git add -f so it travels)
 #   TRAIN_ARGS="--task-warmup 150" ...  # extra train_pedestrian.py options
 #   Hierarchical control (two stages; each stage's $OUT/ckpt goes to its own train/checkpoints/ folder). The skill
 #   lineage of session 14 trains in CG 3 physics (--env solver=cg --env solver_iterations=3) from a standing-pose PD

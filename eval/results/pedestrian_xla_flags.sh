@@ -1,4 +1,4 @@
-# One GPU call (device `run` tool, carry .whl .whl_pg .pedclips; ~8 min): does XLA's Triton GEMM emitter
+# One GPU call (device `run` tool, carry .whl .whl_pg .pedclips; ~6 min: 334 s on an H100): does XLA's Triton GEMM emitter
 # (--xla_gpu_triton_gemm_any=true, the flag MuJoCo Playground's own training scripts set) change the env's throughput?
 # Same card, batch 8192, observation and reward included: Playground's HumanoidWalk and our env (the model's Newton 3 /
 # line search 4) and our CG 3 variant (env step and bare mjx.step) with the flag, then both envs without it.
