@@ -260,3 +260,27 @@ def test_init_policy_refuses_a_run_that_already_has_a_checkpoint(tmp_path, capsy
     with pytest.raises(SystemExit):
         tp.main(["--config", "tiny", "--ckpt", str(tmp_path), "--iterations", "1", "--init-policy", str(tmp_path / "p")])
     assert "already holds checkpoint 3" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_no_amp_baseline_trains_on_the_task_reward_alone(tmp_path):
+    """`train_pedestrian.py --no-amp` (the PPO-without-AMP baseline of the FID table): no style
+    reward, the discriminator is never updated, the reward is the weighted task reward."""
+    from chatdyn.pedestrian import ppo
+    from chatdyn.pedestrian.env import PedestrianEnv
+    from chatdyn.pedestrian.motion.library import load_default_library
+
+    cfg = dataclasses.replace(ppo.TINY, use_amp=False)
+    lib = load_default_library(clips=("motions/isaaclab_amp/humanoid_walk.npz",))
+    trainer = ppo.make_train(cfg, env=PedestrianEnv(lib, cfg.env))
+    init = trainer.init(jax.random.PRNGKey(1))
+    learner, hist = trainer.train(jax.random.PRNGKey(1), ckpt_dir=str(tmp_path), iterations=2)
+    for m in hist:
+        assert m["style_reward"] == 0.0 and "disc_loss" not in m
+        assert m["task_reward"] > 0.0
+        assert m["reward"] == pytest.approx(cfg.w_task * m["task_reward"], rel=1e-5)
+    for a, b in zip(jax.tree_util.tree_leaves(init.disc), jax.tree_util.tree_leaves(learner.disc)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    moved = [not np.allclose(a, b) for a, b in zip(jax.tree_util.tree_leaves(init.policy),
+                                                    jax.tree_util.tree_leaves(learner.policy))]
+    assert any(moved)
