@@ -24,6 +24,9 @@ Any weight file written by `train/train_pedestrian.py --export`, or a training c
   windows. l-FID / l-Div: the same on the low-speed paths against reference windows whose mean root
   speed is below 1 m/s. The reference clips are the training library (walks, runs; clips shorter
   than one window are left out).
+* FID by feature group: the same distance on each third of the features alone (which of them the
+  gap comes from). Gait: cadence (steps/s) and step length in 3 s windows by their mean speed, against
+  the clips' (gait_samples): a shuffling gait shows as many short steps.
 * Foot contact (the physics' quality as a renderer sees it): a foot touches the floor when the lowest
   corner of its sole box is within 5 mm of it (the contacts' impedance width); foot sliding is the mean horizontal speed of that
   corner (the one lowest at the first of two frames) over frame pairs in which the foot touches in
@@ -51,6 +54,11 @@ CONTACT_HEIGHT = 0.005  # m: a sole corner this close to the floor touches it (t
 FEET = ("right_foot", "left_foot")
 PAPER_EF = {"paper: ours": 0.124, "paper: PACER": 0.122, "paper: PACER+": 0.128}
 SPEED_BINS = (0.0, 1.0, 1.5, 2.0, 2.5, float("inf"))  # m/s of a path's mean speed: where falls and lag come from
+GAIT_WINDOW = 90  # frames (3 s: several steps) of a cadence sample
+GAIT_MIN_SPEED = 0.3  # m/s: slower windows have no gait to count
+STEP_HYSTERESIS = 0.03  # m: the fore-aft gap between the feet must pass +-3 cm for a step to count
+GAIT_BINS = (0.3, 1.0, 1.5, 2.5, float("inf"))
+FEATURE_GROUPS = {"kinetic_h": slice(0, 15), "kinetic_v": slice(15, 30), "acceleration": slice(30, 45)}
 
 
 def heldout_paths(n: int, seconds: float, seed: int, max_speed: float | None = None) -> np.ndarray:
@@ -217,6 +225,57 @@ def reference_foot_contact(library) -> dict:
                                  for s, n in zip(library.clip_start, library.clip_len)])
 
 
+def gait_samples(body_pos: np.ndarray, ok: np.ndarray | None = None) -> np.ndarray:
+    """(n, T, 15, 3) body positions -> (m, 2) rows (mean root speed m/s, steps/s) of GAIT_WINDOW windows.
+
+    A step is a swap of which foot is ahead along the direction of travel (the root's displacement
+    over +-5 frames), counted when the fore-aft gap between the feet crosses from beyond
+    +STEP_HYSTERESIS to beyond -STEP_HYSTERESIS or back, so foot jitter does not count. Windows
+    with a frame after a fall (`ok` False) or slower than GAIT_MIN_SPEED (no gait to count) are left out.
+    """
+    from chatdyn.pedestrian import humanoid as H
+
+    rf, lf = H.BODY_NAMES.index("right_foot"), H.BODY_NAMES.index("left_foot")
+    rows = []
+    for i, bp in enumerate(body_pos):
+        root = bp[:, 0, :2]
+        T = len(root)
+        idx = np.arange(T)
+        d = root[np.minimum(idx + 5, T - 1)] - root[np.maximum(idx - 5, 0)]
+        d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
+        gap = np.sum((bp[:, rf, :2] - bp[:, lf, :2]) * d, axis=-1)
+        for s in range(0, T - GAIT_WINDOW + 1, GAIT_WINDOW // 2):
+            if ok is not None and not ok[i, s:s + GAIT_WINDOW].all():
+                continue
+            speed = np.linalg.norm(root[s + GAIT_WINDOW - 1] - root[s]) / ((GAIT_WINDOW - 1) / FPS)
+            if speed < GAIT_MIN_SPEED:
+                continue
+            g = gap[s:s + GAIT_WINDOW]
+            side = np.where(g > STEP_HYSTERESIS, 1, np.where(g < -STEP_HYSTERESIS, -1, 0))
+            side = side[side != 0]
+            rows.append((speed, np.sum(side[1:] != side[:-1]) / (GAIT_WINDOW / FPS)))
+    return np.asarray(rows, dtype=float).reshape(-1, 2)
+
+
+def gait_summary(samples: np.ndarray) -> list[dict]:
+    """Cadence (steps/s) and step length (m) per GAIT_BINS speed bin of gait_samples rows."""
+    out = []
+    for lo, hi in zip(GAIT_BINS[:-1], GAIT_BINS[1:]):
+        m = (samples[:, 0] >= lo) & (samples[:, 0] < hi)
+        sp, cad = samples[m, 0], samples[m, 1]
+        out.append({"lo": lo, "hi": hi, "windows": int(m.sum()),
+                    "cadence": float(cad.mean()) if m.any() else None,
+                    "step_length": float(np.mean(sp / np.maximum(cad, 1e-9))) if m.any() and (cad > 0).all() else None})
+    return out
+
+
+def realism_by_group(feats: np.ndarray, ref: np.ndarray) -> dict:
+    """FID of each kinetic feature group alone (which of them the distance comes from)."""
+    mu, sd = ref.mean(0), ref.std(0) + 1e-6
+    g, r = (feats - mu) / sd, (ref - mu) / sd
+    return {name: frechet_distance(g[:, sl], r[:, sl]) for name, sl in FEATURE_GROUPS.items()}
+
+
 def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx") -> tuple[dict, np.ndarray]:
     """Metrics of one policy on one path set, and its kinetic feature windows."""
     import jax
@@ -233,7 +292,8 @@ def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx") -> tupl
     finite = bool(np.isfinite(rec["xpos"]).all())
     upright = ~np.logical_or.accumulate(rec["fell"][:, :n], axis=1)  # frames before a path's first fall
     foot = foot_contact_summary([foot_contact_samples(rec["xpos"][:, :n], rec["xquat"][:, :n], upright)])
-    return {"foot": foot, "E_f": float(ef.mean()), "E_path": float(ep.mean()), "E_f_no_fall": float(ef[~fell].mean()) if (~fell).any()
+    gait = gait_summary(gait_samples(rec["xpos"][:, :n], upright))
+    return {"foot": foot, "gait": gait, "E_f": float(ef.mean()), "E_path": float(ep.mean()), "E_f_no_fall": float(ef[~fell].mean()) if (~fell).any()
             else float("nan"), "fall_rate": float(fell.mean()), "paths": int(len(paths)), "frames": int(n),
             "finite": finite, "by_speed": by_speed(paths, ef, fell)}, feats
 
@@ -241,7 +301,8 @@ def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx") -> tupl
 def realism(feats: np.ndarray, ref: np.ndarray) -> dict:
     mu, sd = ref.mean(0), ref.std(0) + 1e-6
     g, r = (feats - mu) / sd, (ref - mu) / sd
-    return {"FID": frechet_distance(g, r), "Div": diversity(g), "windows": int(len(feats))}
+    return {"FID": frechet_distance(g, r), "Div": diversity(g), "windows": int(len(feats)),
+            "FID_by_group": realism_by_group(feats, ref)}
 
 
 def _finite_or_null(x):
@@ -292,6 +353,26 @@ def markdown(result: dict) -> str:
         if f:
             lines.append(f"| {name} | {fmt(100 * f['contact_share'], 0)} % | {fmt(f['foot_slide'], 3)} | "
                          f"{fmt(f['penetration_mm'], 1)} / {fmt(f['penetration_p99_mm'], 1)} |")
+    lines += ["", "FID by kinetic feature group alone (held-out paths; horizontal and vertical kinetic energy, "
+              "acceleration, 15 bodies each):", "", "| Method | FID | " + " | ".join(FEATURE_GROUPS) + " |",
+              "|---|---|" + "---|" * len(FEATURE_GROUPS)]
+    for name, r in result["methods"].items():
+        if r is not None and r.get("FID_by_group"):
+            lines.append(f"| {name} | {fmt(r['FID'], 1)} | " + " | ".join(fmt(r["FID_by_group"][k], 1) for k in FEATURE_GROUPS) + " |")
+    lines += ["", f"Gait (held-out paths, {GAIT_WINDOW / FPS:g} s windows before a fall; steps/s and step length in m "
+              "by the window's mean speed; see gait_samples):", "",
+              "| Method | " + " | ".join(f"{lo:g}-{hi:g} m/s" if np.isfinite(hi) else f">= {lo:g} m/s"
+                                         for lo, hi in zip(GAIT_BINS[:-1], GAIT_BINS[1:])) + " |",
+              "|---|" + "---|" * (len(GAIT_BINS) - 1)]
+
+    def gait_cells(rows):
+        return " | ".join(f"{fmt(b['cadence'], 2)} steps/s, {fmt(b['step_length'], 2)} m ({b['windows']})" if b["windows"]
+                          else "—" for b in rows)
+
+    for name, g in [("reference clips", ref.get("gait"))] + [(n, r.get("gait")) for n, r in result["methods"].items()
+                                                            if r is not None]:
+        if g:
+            lines.append(f"| {name} | {gait_cells(g)} |")
     lines += ["", "Held-out paths by their mean speed (falls / paths, E_f in m):", "",
               "| Method | " + " | ".join(f"{lo:g}-{hi:g} m/s" if np.isfinite(hi) else f">= {lo:g} m/s"
                                          for lo, hi in zip(SPEED_BINS[:-1], SPEED_BINS[1:])) + " |",
@@ -340,7 +421,10 @@ def main(argv=None) -> int:
               "device": str(jax.devices()[0]), "physics": args.backend, "paths": args.paths, "low_paths": low_n,
               "plan_paths": args.plan_paths, "seconds": args.seconds, "seed": args.seed, "reference": {"windows": int(len(ref)), "low_windows": int(len(ref_low)),
                                                "Div": diversity(norm_all), "l-Div": diversity(norm_low),
-                                               "foot": reference_foot_contact(library)},
+                                               "foot": reference_foot_contact(library),
+                                               "gait": gait_summary(np.concatenate(
+                                                   [gait_samples(library.body_pos[None, st:st + n])
+                                                    for st, n in zip(library.clip_start, library.clip_len)]))},
               "methods": {}}
     for name, w in (("ours (PPO + AMP)", args.weights), ("PPO without AMP", args.no_amp_weights),
                     ("AMP, direct PD", args.direct_pd_weights)):

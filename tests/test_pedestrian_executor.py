@@ -145,7 +145,11 @@ def test_pedestrian_eval_tiny(tiny_policy, tmp_path):
     assert ours["paths"] == 2 and ours["frames"] == 61 and ours["windows"] > 0
     assert res["reference"]["windows"] > 100 and res["reference"]["low_windows"] > 10
     assert 0 < res["reference"]["foot"]["contact_share"] < 1 and 0 <= ours["foot"]["contact_share"] <= 1
-    assert "foot sliding" in out.with_suffix(".md").read_text()
+    md = out.with_suffix(".md").read_text()
+    assert "foot sliding" in md and "| reference clips | 1." in md  # the clips' walks: 1-2 steps/s
+    walk = res["reference"]["gait"][0]
+    assert walk["windows"] > 10 and 1.0 < walk["cadence"] < 2.5 and 0.2 < walk["step_length"] < 1.0
+    assert all(np.isfinite(v) for v in ours["FID_by_group"].values())
     assert sum(r["paths"] for r in ours["by_speed"]) == 2
     assert sum(r["falls"] for r in ours["by_speed"]) == round(2 * ours["fall_rate"])
     planned = ours["planner"]
@@ -182,6 +186,39 @@ def test_eval_metrics_on_known_inputs():
     assert [(r["lo"], r["paths"], r["falls"]) for r in rows] == [(0.0, 1, 0), (1.0, 0, 0), (1.5, 2, 1), (2.0, 0, 0),
                                                                  (2.5, 0, 0)]
     assert rows[0]["E_f"] == pytest.approx(0.1) and rows[2]["E_f"] == pytest.approx(0.3) and rows[1]["E_f"] is None
+
+
+def test_gait_and_feature_groups_on_known_motion():
+    import pedestrian_eval as pe
+    from chatdyn.pedestrian import humanoid as H
+
+    rf, lf = H.BODY_NAMES.index("right_foot"), H.BODY_NAMES.index("left_foot")
+    t = np.arange(pe.GAIT_WINDOW) / pe.FPS
+    walk = np.zeros((1, len(t), 15, 3))
+    walk[0, :, :, 0] = 1.0 * t[:, None]  # 1 m/s along x
+    gap = 0.4 * np.sin(2 * np.pi * t + 0.3)  # the feet swap 6 times in the 3 s window: 2 steps/s
+    walk[0, :, rf, 0] += gap / 2
+    walk[0, :, lf, 0] -= gap / 2
+    rows = pe.gait_samples(walk)
+    np.testing.assert_allclose(rows, [[1.0, 2.0]], rtol=1e-6)
+    shuffle = walk.copy()  # foot jitter inside the hysteresis band is no step
+    shuffle[0, :, rf, 0] = t + 0.01 * np.sin(2 * np.pi * 6 * t)
+    shuffle[0, :, lf, 0] = t
+    assert pe.gait_samples(shuffle)[0, 1] == 0.0
+    standing = np.zeros_like(walk)
+    assert pe.gait_samples(standing).shape == (0, 2)  # below GAIT_MIN_SPEED: no gait to count
+    ok = np.ones((1, len(t)), bool)
+    ok[0, -1] = False  # a window with a frame after a fall is left out
+    assert pe.gait_samples(walk, ok).shape == (0, 2)
+    summary = pe.gait_summary(rows)
+    assert summary[1]["windows"] == 1 and summary[1]["cadence"] == pytest.approx(2.0)
+    assert summary[1]["step_length"] == pytest.approx(0.5) and summary[0]["cadence"] is None
+    rng = np.random.default_rng(0)
+    ref = rng.normal(size=(400, 45))
+    moved = ref.copy()
+    moved[:, 30:] += 1.0  # only the acceleration features differ
+    g = pe.realism_by_group(moved, ref)
+    assert g["kinetic_h"] < 1e-6 and g["kinetic_v"] < 1e-6 and g["acceleration"] == pytest.approx(15.0, rel=0.05)
 
 
 def test_foot_contact_on_known_motion():
