@@ -82,6 +82,7 @@ VARIANTS = {
     "cg4": ({"solver": "cg", "solver_iterations": 4, "ls_iterations": 4}, []),
     "cg4_ls2": ({"solver": "cg", "solver_iterations": 4, "ls_iterations": 2}, []),
     "cg3": ({"solver": "cg", "solver_iterations": 3, "ls_iterations": 4}, []),
+    "cg3_ls2": ({"solver": "cg", "solver_iterations": 3, "ls_iterations": 2}, []),
     "no_eulerdamp": ({"eulerdamp": False}, []),
     "dt90": ({"timestep": 1.0 / 90.0}, []),
     "no_pair": ({}, [_no_pairs]),
