@@ -269,10 +269,15 @@ def gait_summary(samples: np.ndarray) -> list[dict]:
     return out
 
 
+def _standardised(feats: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Both feature sets in the reference windows' standard units."""
+    mu, sd = ref.mean(0), ref.std(0) + 1e-6
+    return (feats - mu) / sd, (ref - mu) / sd
+
+
 def realism_by_group(feats: np.ndarray, ref: np.ndarray) -> dict:
     """FID of each kinetic feature group alone (which of them the distance comes from)."""
-    mu, sd = ref.mean(0), ref.std(0) + 1e-6
-    g, r = (feats - mu) / sd, (ref - mu) / sd
+    g, r = _standardised(feats, ref)
     return {name: frechet_distance(g[:, sl], r[:, sl]) for name, sl in FEATURE_GROUPS.items()}
 
 
@@ -299,8 +304,7 @@ def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx") -> tupl
 
 
 def realism(feats: np.ndarray, ref: np.ndarray) -> dict:
-    mu, sd = ref.mean(0), ref.std(0) + 1e-6
-    g, r = (feats - mu) / sd, (ref - mu) / sd
+    g, r = _standardised(feats, ref)
     return {"FID": frechet_distance(g, r), "Div": diversity(g), "windows": int(len(feats)),
             "FID_by_group": realism_by_group(feats, ref)}
 
@@ -318,6 +322,12 @@ def _finite_or_null(x):
 
 def fmt(x, nd=3) -> str:
     return "—" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{nd}f}"
+
+
+def _speed_bin_header(bins) -> list[str]:
+    """Header and rule of a markdown table with one column per speed bin."""
+    return ["| Method | " + " | ".join(f"{lo:g}-{hi:g} m/s" if np.isfinite(hi) else f">= {lo:g} m/s"
+                                     for lo, hi in zip(bins[:-1], bins[1:])) + " |", "|---|" + "---|" * (len(bins) - 1)]
 
 
 def markdown(result: dict) -> str:
@@ -361,9 +371,7 @@ def markdown(result: dict) -> str:
             lines.append(f"| {name} | {fmt(r['FID'], 1)} | " + " | ".join(fmt(r["FID_by_group"][k], 1) for k in FEATURE_GROUPS) + " |")
     lines += ["", f"Gait (held-out paths, {GAIT_WINDOW / FPS:g} s windows before a fall; steps/s and step length in m "
               "by the window's mean speed; see gait_samples):", "",
-              "| Method | " + " | ".join(f"{lo:g}-{hi:g} m/s" if np.isfinite(hi) else f">= {lo:g} m/s"
-                                         for lo, hi in zip(GAIT_BINS[:-1], GAIT_BINS[1:])) + " |",
-              "|---|" + "---|" * (len(GAIT_BINS) - 1)]
+              *_speed_bin_header(GAIT_BINS)]
 
     def gait_cells(rows):
         return " | ".join(f"{fmt(b['cadence'], 2)} steps/s, {fmt(b['step_length'], 2)} m ({b['windows']})" if b["windows"]
@@ -374,9 +382,7 @@ def markdown(result: dict) -> str:
         if g:
             lines.append(f"| {name} | {gait_cells(g)} |")
     lines += ["", "Held-out paths by their mean speed (falls / paths, E_f in m):", "",
-              "| Method | " + " | ".join(f"{lo:g}-{hi:g} m/s" if np.isfinite(hi) else f">= {lo:g} m/s"
-                                         for lo, hi in zip(SPEED_BINS[:-1], SPEED_BINS[1:])) + " |",
-              "|---|" + "---|" * (len(SPEED_BINS) - 1)]
+              *_speed_bin_header(SPEED_BINS)]
     for name, r in result["methods"].items():
         if r is not None and r.get("by_speed"):
             lines.append(f"| {name} | " + " | ".join(f"{b['falls']} / {b['paths']}, {fmt(b['E_f'])}" for b in r["by_speed"]) + " |")
@@ -416,7 +422,7 @@ def main(argv=None) -> int:
     library = load_default_library()
     ref, ref_speed = reference_features(library)
     ref_low = ref[ref_speed < LOW_SPEED]
-    norm_all, norm_low = (ref - ref.mean(0)) / (ref.std(0) + 1e-6), (ref_low - ref.mean(0)) / (ref.std(0) + 1e-6)
+    norm_low, norm_all = _standardised(ref_low, ref)
     result = {"command": "python " + " ".join([sys.argv[0]] + list(argv if argv is not None else sys.argv[1:])),
               "device": str(jax.devices()[0]), "physics": args.backend, "paths": args.paths, "low_paths": low_n,
               "plan_paths": args.plan_paths, "seconds": args.seconds, "seed": args.seed, "reference": {"windows": int(len(ref)), "low_windows": int(len(ref_low)),
