@@ -263,9 +263,10 @@ def gait_summary(samples: np.ndarray) -> list[dict]:
     for lo, hi in zip(GAIT_BINS[:-1], GAIT_BINS[1:]):
         m = (samples[:, 0] >= lo) & (samples[:, 0] < hi)
         sp, cad = samples[m, 0], samples[m, 1]
+        stepping = cad > 0  # a window that moves without a step (sliding) has no step length
         out.append({"lo": lo, "hi": hi, "windows": int(m.sum()),
                     "cadence": float(cad.mean()) if m.any() else None,
-                    "step_length": float(np.mean(sp / np.maximum(cad, 1e-9))) if m.any() and (cad > 0).all() else None})
+                    "step_length": float(np.mean(sp[stepping] / cad[stepping])) if stepping.any() else None})
     return out
 
 

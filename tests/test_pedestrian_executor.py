@@ -213,6 +213,8 @@ def test_gait_and_feature_groups_on_known_motion():
     summary = pe.gait_summary(rows)
     assert summary[1]["windows"] == 1 and summary[1]["cadence"] == pytest.approx(2.0)
     assert summary[1]["step_length"] == pytest.approx(0.5) and summary[0]["cadence"] is None
+    slid = pe.gait_summary(np.array([[1.2, 2.0], [1.2, 0.0]]))[1]  # a window sliding without a step
+    assert slid["cadence"] == pytest.approx(1.0) and slid["step_length"] == pytest.approx(0.6)
     rng = np.random.default_rng(0)
     ref = rng.normal(size=(400, 45))
     moved = ref.copy()
