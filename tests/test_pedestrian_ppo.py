@@ -150,10 +150,20 @@ def test_disc_replay_ring_fills_one_slot_per_iteration():
 
     from chatdyn.pedestrian import ppo
 
-    cfg = dataclasses.replace(ppo.TINY, disc_replay=2)
+    cfg = dataclasses.replace(ppo.TINY, disc_replay=2, amp_window=3)
     trainer = ppo.make_train(cfg)
     learner = trainer.place(trainer.init(jax.random.PRNGKey(0)))
     env_state, hist = trainer.init_envs(jax.random.PRNGKey(1))
+    # start windows: the start's own feature last, before it the clip frames that led to its start frame
+    lib = trainer.env.library
+    expert = amp.expert_features(lib)
+    norm = (expert - expert.mean(0)) / (expert.std(0) + 1e-3)
+    win, frame = np.asarray(hist["win"]), np.asarray(env_state.info["ref_frame"])
+    ref = ~np.asarray(env_state.info["fallen_start"])
+    assert ref.any() and win.shape[1] == 3
+    for i in np.flatnonzero(ref):
+        past = np.maximum(frame[i] + np.array([-2, -1]), lib.clip_start[lib.clip_id[frame[i]]])
+        assert np.allclose(win[i, :2], norm[past], atol=1e-5)
     start = np.asarray(hist["replay"])
     assert start.shape == (cfg.num_envs, 2, hist["win"].shape[1] * hist["win"].shape[2])
     learner, env_state, hist, m = trainer.iteration(learner, env_state, hist)
@@ -166,6 +176,24 @@ def test_disc_replay_ring_fills_one_slot_per_iteration():
     assert int(learner.iteration) == 2 and float(jnp.isfinite(m["disc_loss"]))
     with pytest.raises(Exception, match="disc_replay"):
         ppo.make_train(dataclasses.replace(ppo.TINY, disc_replay=-1))
+
+
+def test_start_windows_take_the_clip_history_of_reference_starts():
+    import jax.numpy as jnp
+
+    from chatdyn.pedestrian import ppo
+
+    expert = jnp.arange(10.0)[:, None] * jnp.ones((1, 2))  # frame k's feature is (k, k)
+    clip_first = jnp.array([0] * 4 + [4] * 6)  # clips: frames 0-3 and 4-9
+    cur = jnp.array([[50.0, 50.0], [60.0, 60.0], [70.0, 70.0]])
+    w = np.asarray(ppo.start_windows(cur, jnp.array([8, 5, 8]), jnp.array([False, False, True]), expert,
+                                     clip_first, 4))
+    assert w.shape == (3, 4, 2)
+    assert np.array_equal(w[0, :, 0], [5, 6, 7, 50])  # frames 5-7 led to frame 8
+    assert np.array_equal(w[1, :, 0], [4, 4, 4, 60])  # clamped at its clip's first frame, not clip 0's
+    assert np.array_equal(w[2, :, 0], [70, 70, 70, 70])  # a fallen start has no past: its own feature repeated
+    assert np.array_equal(np.asarray(ppo.start_windows(cur, jnp.array([8, 5, 8]), jnp.array([False] * 3), expert,
+                                                       clip_first, 1)), np.asarray(cur)[:, None])
 
 
 def test_expert_sampling_clip_gives_every_clip_the_same_share():

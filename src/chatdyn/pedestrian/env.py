@@ -268,8 +268,8 @@ class PedestrianEnv:
     def _fallen(self, d: mjx.Data) -> jax.Array:
         return (d.xpos[3, 2] < self.cfg.fall_head_height) | (d.xpos[1, 2] < self.cfg.fall_pelvis_height)
 
-    def _init_pose(self, key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """qpos, qvel, is_fallen_start: a reference frame, perturbed, or dropped in a fallen pose."""
+    def _init_pose(self, key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        """qpos, qvel, is_fallen_start, library frame: a reference frame, perturbed, or dropped in a fallen pose."""
         k_frame, k_mode, k_rot, k_vel, k_joint = jax.random.split(key, 5)
         if self.cfg.init_sampling == "frame":  # (the executor's native starts repeat this draw)
             i = jax.random.randint(k_frame, (), 0, self._ref_frames)
@@ -295,12 +295,12 @@ class PedestrianEnv:
         d = mjx.kinematics(self.model, self._data0.replace(qpos=qpos))
         lowest = self._lowest_geom_z(d)
         lift = jnp.where(fallen, self.cfg.fallen_clearance - lowest, jnp.maximum(0.0, -lowest))
-        return qpos.at[2].add(lift), qvel, fallen
+        return qpos.at[2].add(lift), qvel, fallen, i.astype(jnp.int32)
 
     # -- API ---------------------------------------------------------------------------------------
     def reset(self, key: jax.Array, path: jax.Array | None = None) -> State:
         k_pose, k_path, k_next = jax.random.split(key, 3)
-        qpos, qvel, fallen = self._init_pose(k_pose)
+        qpos, qvel, fallen, frame = self._init_pose(k_pose)
         yaw = Fe.heading(qpos[3:7])
         if path is not None:
             # executor: start on the given path, facing along its first segment
@@ -330,7 +330,8 @@ class PedestrianEnv:
         task = jnp.zeros(self.cfg.task_slots)
         task_mask = jnp.zeros(self.cfg.task_kinds)
         info = {"t": t, "path": path, "fallen_start": fallen, "key": k_next, "task": task, "task_mask": task_mask,
-                "amp_feat": self._amp_feat(d), "truncation": jnp.zeros(())}
+                "amp_feat": self._amp_feat(d), "truncation": jnp.zeros(()),
+                "ref_frame": frame}  # the library frame the start came from (the trainer's AMP history)
         if self.cfg.max_lead > 0:
             info["t_ref"] = t  # the observed path's clock (see EnvConfig.max_lead)
         metrics = {"task_reward": jnp.zeros(()), "deviation": jnp.zeros(()), "fell": jnp.zeros(()),

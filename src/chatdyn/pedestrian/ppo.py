@@ -131,6 +131,22 @@ def expert_window_weights(library, starts: np.ndarray, mode: str) -> np.ndarray:
         raise ChatDynError(f"expert_sampling: {e}") from None
 
 
+def start_windows(cur: jax.Array, ref_frame: jax.Array, fallen: jax.Array, expert_norm: jax.Array,
+                  clip_first: jax.Array, window: int) -> jax.Array:
+    """AMP windows (B, window, F) of fresh starts, normalised features: the start's own feature last,
+    before it the clip's frames that led to the start frame (clamped at the clip's first frame), as
+    the AMP reference implementation fills a reference start's history; fallen starts have no past
+    motion and repeat their own feature. A window of repeated frames shows a body frozen in mid-stride,
+    which the discriminator scores as fake: with windows longer than 2 frames that would be a good
+    share of every short episode."""
+    if window == 1:
+        return cur[:, None]
+    past = ref_frame[:, None] + jnp.arange(-(window - 1), 0)[None, :]
+    past = jnp.maximum(past, clip_first[ref_frame][:, None])
+    hist = jnp.where(fallen[:, None, None], cur[:, None], expert_norm[past])
+    return jnp.concatenate([hist, cur[:, None]], axis=1)
+
+
 class TrainingError(ChatDynError):
     """Training produced non-finite losses; nothing was checkpointed from that iteration on."""
 
@@ -405,14 +421,16 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
     if R < 0 or not 0.0 <= cfg.disc_replay_frac <= 1.0:
         raise ChatDynError(f"disc_replay must be >= 0 and disc_replay_frac in [0, 1], got {R}, {cfg.disc_replay_frac}")
     mb = B * T // n_mb  # this device's share of a minibatch
-    expert = amp.expert_features(_library_of(env))
+    lib = _library_of(env)
+    expert = amp.expert_features(lib)
     feat_mean = jnp.asarray(expert.mean(0))
     feat_std = jnp.asarray(expert.std(0) + 1e-3)
     expert_norm = jnp.asarray((expert - expert.mean(0)) / (expert.std(0) + 1e-3))
-    starts_np = _library_of(env).window_starts(W)
+    starts_np = lib.window_starts(W)
     starts = jnp.asarray(starts_np)
-    start_p = jnp.asarray(expert_window_weights(_library_of(env), starts_np, cfg.expert_sampling))
+    start_p = jnp.asarray(expert_window_weights(lib, starts_np, cfg.expert_sampling))
     F = expert.shape[1]
+    clip_first = jnp.asarray(lib.clip_start[lib.clip_id], jnp.int32)  # each frame's clip's first frame
 
     policy_net, value_net, disc_net, tx_p, tx_v, tx_d = _nets(cfg, env.action_size)
     v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
@@ -427,7 +445,7 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
         if jax.tree_util.tree_structure(probe) != jax.tree_util.tree_structure(low_disc) or any(
                 a.shape != b.shape for a, b in zip(jax.tree.leaves(probe), jax.tree.leaves(low_disc))):
             raise ChatDynError(f"{cfg.low_level}: its discriminator does not have this config's layout "
-                               f"(disc_hidden {cfg.disc_hidden}, latent_dim {cfg.latent_dim})")
+                               f"(disc_hidden {cfg.disc_hidden}, latent_dim {cfg.latent_dim}, amp_window {cfg.amp_window})")
 
     def init(key):
         learner = init_learner(cfg, key, env.obs_size, env.action_size, W * F)
@@ -438,10 +456,14 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
     def norm_feat(f):
         return (f - feat_mean) / feat_std
 
+    def fresh_windows(s):
+        return start_windows(norm_feat(s.info["amp_feat"]), s.info["ref_frame"], s.info["fallen_start"],
+                             expert_norm, clip_first, W)
+
     @partial(jax.jit, out_shardings=par.sharding(mesh))
     def init_envs(key):  # all envs, split over the devices
         s = v_reset(jax.random.split(key, B_all))
-        win = jnp.repeat(norm_feat(s.info["amp_feat"])[:, None], W, axis=1)
+        win = fresh_windows(s)
         hist = {"win": win}  # AMP windows; with R, also the replay ring
         if R:  # the replay starts filled with the start windows (valid samples of the start poses)
             hist["replay"] = jnp.repeat(win.reshape(B_all, 1, -1), R, axis=1)
@@ -455,7 +477,7 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
         nb = hist["win"].shape[0]
         k_pool, k_act = jax.random.split(key)
         pool = v_reset(jax.random.split(k_pool, nb))  # fresh starts for envs that finish in this rollout
-        pool_hist = jnp.repeat(norm_feat(pool.info["amp_feat"])[:, None], W, axis=1)
+        pool_hist = fresh_windows(pool)
 
         def one(carry, k):
             s, h = carry
