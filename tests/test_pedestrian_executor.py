@@ -251,3 +251,20 @@ def test_foot_contact_on_known_motion():
     xpos[0, :, r, 2] = 0.045 - 0.001
     f3 = pe.foot_contact_summary([pe.foot_contact_samples(xpos, xquat, np.ones((1, T), bool))])
     np.testing.assert_allclose(f3["penetration_mm"], 1.0, rtol=1e-6)
+
+
+def test_extend_path_walks_on_at_the_end_velocity_and_holds_a_stop():
+    from chatdyn.pedestrian.executor import END_VELOCITY_FRAMES, extend_path
+
+    t = np.arange(31, dtype=np.float32)[:, None]
+    walking = np.concatenate([t * 0.05, t * 0.0], axis=1)  # 1.5 m/s along x at 30 Hz
+    out = extend_path(walking, 40)
+    assert out.shape == (40, 2) and out.dtype == np.float32 and np.array_equal(out[:31], walking)
+    np.testing.assert_allclose(out[31:, 0], 0.05 * np.arange(31, 40), atol=1e-5)  # on at 1.5 m/s, straight
+    np.testing.assert_allclose(out[31:, 1], 0.0)
+    stopped = np.concatenate([walking[:20], np.repeat(walking[19:20], 11, 0)])  # stands for its last 11 frames
+    assert END_VELOCITY_FRAMES < 11
+    np.testing.assert_allclose(extend_path(stopped, 40)[31:], np.repeat(stopped[-1:], 9, 0))
+    assert extend_path(walking, 31) is walking and extend_path(walking, 10) is walking  # long enough: untouched
+    two = np.array([[0.0, 0.0], [0.0, 0.1]], np.float32)  # shorter than the velocity window: its one step
+    np.testing.assert_allclose(extend_path(two, 4)[2:], [[0.0, 0.2], [0.0, 0.3]], atol=1e-6)

@@ -277,7 +277,7 @@ def closed_loop(policy):
     mjx_rec = executor.rollout(policy, list(raw), key, **kw)
     n_frames = mjx_rec["xpos"].shape[1]
     env = _env(policy, n_frames)
-    padded = np.stack([np.concatenate([p, np.repeat(p[-1:], env.path_len - len(p), 0)]) for p in raw])
+    padded = np.stack([executor.extend_path(np.asarray(p, np.float32), env.path_len) for p in raw])  # as rollout pads
     nat_rec = native.rollout_native(policy, padded, n_frames, key)
     m = raw.shape[1]
     err = lambda r: np.linalg.norm(r["xpos"][:, :m, 0, :2] - raw, axis=-1).mean(axis=1)  # noqa: E731

@@ -6,7 +6,9 @@
 
 Planned paths are resampled to the 30 Hz control rate and padded to a few fixed shapes (frames to
 a multiple of 64, pedestrians to a power of two >= 4, then to a multiple of the device count) so
-compiled rollouts are reused across calls; the batch is split over the visible devices.
+compiled rollouts are reused across calls; the batch is split over the visible devices. Past its
+last point a path goes on at its end velocity (extend_path): the policy looks 2 s ahead, and a
+path held at its end would show every pedestrian still walking at the end of a plan a stop.
 Each pedestrian gains `frames` = {"t", "x", "y", "heading", "speed"} of its pelvis at 30 Hz and, in
 `extra`, "bodies" (15 names), "body_pos" (frames x 15 x 3, metres, z up), "body_rot" (frames x 15 x 4,
 wxyz, world), "joints" and "joint_angles" (frames x 28, radians). Vehicles are left untouched.
@@ -49,6 +51,8 @@ MAX_LEAD = 2.0
 # falls 17 -> 7; on the held-out random paths (512) E_f 0.165 -> 0.154 m, falls 8 -> 9. 0.15 and 0 fell
 # more, 0.6 lurched more.
 REST_START_VEL_SCALE = 0.3
+# control steps over which a path's end velocity is measured (0.2 s) for its continuation (extend_path)
+END_VELOCITY_FRAMES = 6
 
 
 @dataclass(frozen=True)
@@ -243,6 +247,19 @@ def backend_for(backend: str, devices: tuple) -> str:
     return backend
 
 
+def extend_path(path: np.ndarray, length: int) -> np.ndarray:
+    """`path` (L, 2) at 30 Hz continued to `length` points at its end velocity (the mean over its last
+    END_VELOCITY_FRAMES steps): a path that ends at rest is held at its last point, one that ends
+    walking walks on, straight, at that speed."""
+    extra = length - path.shape[0]
+    if extra <= 0:
+        return path
+    k = min(END_VELOCITY_FRAMES, path.shape[0] - 1)
+    velocity = (path[-1] - path[-1 - k]) / k
+    tail = path[-1] + velocity * np.arange(1, extra + 1, dtype=path.dtype)[:, None]
+    return np.concatenate([path, tail.astype(path.dtype)])
+
+
 def rollout(policy: Policy, paths: list[np.ndarray], key: jax.Array, devices: int | None = None,
             backend: str = "auto") -> dict:
     """Roll the policy out along xy paths sampled at 30 Hz (each (L_i, 2)).
@@ -259,12 +276,12 @@ def rollout(policy: Policy, paths: list[np.ndarray], key: jax.Array, devices: in
         from chatdyn.pedestrian.native import native_env, rollout_native  # lazy: native imports this module
 
         L = native_env(rollout_env_config(policy.env_config, n_frames)).path_len
-        padded = np.stack([np.concatenate([p, np.repeat(p[-1:], L - p.shape[0], 0)]) for p in paths])
+        padded = np.stack([extend_path(p, L) for p in paths])
         return rollout_native(policy, padded, n_frames, key)
     env, run = _rollout_fn(policy.env_config, policy.hidden, n_frames, devs, policy.low_key)
     _check_policy(policy, env)
     n = par.padded_size(max(MIN_BATCH, 1 << (len(paths) - 1).bit_length()), len(devs))
-    padded = [np.concatenate([p, np.repeat(p[-1:], env.path_len - p.shape[0], 0)]) for p in paths]
+    padded = [extend_path(p, env.path_len) for p in paths]
     padded += [padded[0]] * (n - len(paths))
     mesh = par.make_mesh(list(devs))
     out = run(*par.replicate((policy.tree(), policy.obs_stats), mesh),
@@ -328,5 +345,5 @@ def track_pedestrians(plans: list[ScenePlan], params=None, key: jax.Array | None
     return out
 
 
-__all__ = ["BACKENDS", "backend_for", "Policy", "WEIGHTS", "load_policy", "as_policy", "hidden_sizes", "rollout", "rollout_env_config",
+__all__ = ["BACKENDS", "backend_for", "extend_path", "Policy", "WEIGHTS", "load_policy", "as_policy", "hidden_sizes", "rollout", "rollout_env_config",
            "resample_30hz", "track_pedestrians"]
