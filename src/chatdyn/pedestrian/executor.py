@@ -257,7 +257,7 @@ def extend_path(path: np.ndarray, length: int) -> np.ndarray:
     k = min(END_VELOCITY_FRAMES, path.shape[0] - 1)
     velocity = (path[-1] - path[-1 - k]) / k
     tail = path[-1] + velocity * np.arange(1, extra + 1, dtype=path.dtype)[:, None]
-    return np.concatenate([path, tail.astype(path.dtype)])
+    return np.concatenate([path, tail])
 
 
 def rollout(policy: Policy, paths: list[np.ndarray], key: jax.Array, devices: int | None = None,

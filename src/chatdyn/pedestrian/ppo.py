@@ -139,8 +139,6 @@ def start_windows(cur: jax.Array, ref_frame: jax.Array, fallen: jax.Array, exper
     motion and repeat their own feature. A window of repeated frames shows a body frozen in mid-stride,
     which the discriminator scores as fake: with windows longer than 2 frames that would be a good
     share of every short episode."""
-    if window == 1:
-        return cur[:, None]
     past = ref_frame[:, None] + jnp.arange(-(window - 1), 0)[None, :]
     past = jnp.maximum(past, clip_first[ref_frame][:, None])
     hist = jnp.where(fallen[:, None, None], cur[:, None], expert_norm[past])
