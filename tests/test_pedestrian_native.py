@@ -157,20 +157,32 @@ def test_bad_input_is_a_clear_error(policy):
         native.rollout_native(policy, _paths(env.path_len)[:2], N_FRAMES, jax.random.split(jax.random.PRNGKey(0), 3))
 
 
-def test_rest_starts_take_a_share_of_the_frame_velocities(policy):
+def test_start_velocities_follow_the_path_start_speed(policy):
     import dataclasses
 
     from chatdyn.pedestrian import executor, native
 
     env = _env(policy)
     assert env.cfg.rest_start_vel_scale == executor.REST_START_VEL_SCALE < 1  # the executor's rollouts scale
-    full = native.native_env(dataclasses.replace(env.cfg, rest_start_vel_scale=1.0))
+    lo, hi = executor.START_VEL_SCALE
+    assert (env.cfg.start_vel_scale_min, env.cfg.start_vel_scale_max) == (lo, hi) and lo <= 1 < hi
+    full = native.native_env(dataclasses.replace(env.cfg, rest_start_vel_scale=1.0, start_vel_scale_min=1.0,
+                                                 start_vel_scale_max=1.0))
     paths = _paths(env.path_len)
+    t = np.arange(env.path_len) / 30.0
+    paths = np.concatenate([paths, np.stack([3.0 * t, 0 * t], 1)[None], np.stack([0.2 * t, 0 * t], 1)[None]])
     keys = jax.random.split(jax.random.PRNGKey(3), len(paths))
     (q, v), (q1, v1) = native.start_states(env, paths, keys), native.start_states(full, paths, keys)
-    np.testing.assert_array_equal(q, q1)
-    np.testing.assert_allclose(v[3], executor.REST_START_VEL_SCALE * v1[3])  # the standing one
-    np.testing.assert_array_equal(v[:3], v1[:3])  # the three that walk from the start
+    np.testing.assert_array_equal(q, q1)  # poses are untouched
+    for i in (3, 5):  # standing still, and 0.2 m/s: both start at rest
+        np.testing.assert_allclose(v[i], executor.REST_START_VEL_SCALE * v1[i])
+    frame_speed = np.linalg.norm(v1[:, :2], axis=1)
+    assert (frame_speed > 1.0).all()  # the start frames are walks
+    path_speed = np.linalg.norm(paths[:, 10] - paths[:, 0], axis=1) * 3  # over the first third of a second
+    for i in (0, 1, 2, 4):  # moving starts: scaled toward the path's speed, within [lo, hi]
+        want = np.clip(path_speed[i] / frame_speed[i], lo, hi)
+        np.testing.assert_allclose(v[i], want * v1[i], rtol=1e-6, atol=1e-9)
+    assert np.linalg.norm(v[4, :2]) == pytest.approx(hi * frame_speed[4])  # 3 m/s: clipped at hi, still slower
 
 
 # -- slow: against MJX ---------------------------------------------------------------------------------

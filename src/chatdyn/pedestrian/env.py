@@ -84,6 +84,12 @@ class EnvConfig:
     # at full speed a pedestrian meant to stand lurched ~0.45 m and fell more often (see
     # executor.REST_START_VEL_SCALE).
     rest_start_vel_scale: float = 1.0
+    # Executor only (1, 1 = off, as in training): a path that does not start at rest starts with its frame's
+    # velocities scaled by the path's start speed over the frame's root speed, clipped to [min, max]. The
+    # start frames are walks at 1.35-1.84 m/s; a path starting at 2.5 m/s otherwise begins ~1 m/s too slow
+    # and the humanoid lags for its first seconds (see executor.START_VEL_SCALE).
+    start_vel_scale_min: float = 1.0
+    start_vel_scale_max: float = 1.0
 
 
 @jax.tree_util.register_dataclass
@@ -114,6 +120,23 @@ def start_is_at_rest(path, hz: float, xp=jnp):
     """Whether an executor path (L, 2) sampled at `hz` (the control rate) starts at rest; batches (..., L, 2)."""
     k = min(REST_FRAMES, path.shape[-2] - 1)
     return xp.linalg.norm(path[..., k, :] - path[..., 0, :], axis=-1) < REST_SPEED * k / hz
+
+
+def scales_start_velocity(cfg: EnvConfig) -> bool:
+    """Whether executor starts scale their frame's velocities (start_velocity_scale is not 1)."""
+    return (cfg.rest_start_vel_scale, cfg.start_vel_scale_min, cfg.start_vel_scale_max) != (1.0, 1.0, 1.0)
+
+
+def start_velocity_scale(path, qvel, cfg: EnvConfig, xp=jnp):
+    """The factor on an executor start frame's velocities qvel (..., nv) for its path (..., L, 2), shape (..., 1):
+    rest_start_vel_scale where the path starts at rest, else the path's speed over its first REST_FRAMES
+    frames divided by the frame's root speed, clipped to [start_vel_scale_min, start_vel_scale_max]."""
+    k = min(REST_FRAMES, path.shape[-2] - 1)
+    path_speed = xp.linalg.norm(path[..., k, :] - path[..., 0, :], axis=-1) * cfg.control_hz / k
+    frame_speed = xp.maximum(xp.linalg.norm(qvel[..., :2], axis=-1), 1e-3)
+    moving = xp.clip(path_speed / frame_speed, cfg.start_vel_scale_min, cfg.start_vel_scale_max)
+    scale = xp.where(start_is_at_rest(path, cfg.control_hz, xp), cfg.rest_start_vel_scale, moving)
+    return scale[..., None]
 
 
 def path_len_of(cfg: EnvConfig) -> int:
@@ -311,8 +334,8 @@ class PedestrianEnv:
             c, s = jnp.cos(want - yaw), jnp.sin(want - yaw)
             rz = jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
             qvel = qvel.at[:3].set(rz @ qvel[:3])  # angular part is in the pelvis frame: unchanged
-            if self.cfg.rest_start_vel_scale != 1.0:
-                qvel = jnp.where(start_is_at_rest(path, self.cfg.control_hz), self.cfg.rest_start_vel_scale * qvel, qvel)
+            if scales_start_velocity(self.cfg):
+                qvel = start_velocity_scale(path, qvel, self.cfg) * qvel
             yaw = want
         else:
             local, _ = random_path(k_path, self.cfg, self.path_len, self.dt)

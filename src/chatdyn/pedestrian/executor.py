@@ -51,6 +51,12 @@ MAX_LEAD = 2.0
 # falls 17 -> 7; on the held-out random paths (512) E_f 0.165 -> 0.154 m, falls 8 -> 9. 0.15 and 0 fell
 # more, 0.6 lurched more.
 REST_START_VEL_SCALE = 0.3
+# Any other path starts with its frame's velocities scaled by the path's start speed over the frame's, clipped
+# to this range (EnvConfig.start_vel_scale_min/max): the start frames walk at 1.35-1.84 m/s, so a fast path
+# began too slow and lagged for its first seconds. Shipped export, C MuJoCo, held-out 10 s paths, E_f without
+# falls: 0.141 -> 0.124 m (1024 paths, seed 0), 0.133 -> 0.119 (768, seed 7); falls 14 -> 13 and 12 -> 14. A
+# higher cap fell more (1.2: 1.7 %, 1.3: 2.0 % on the 1024); slowing slow starts did nothing (session 18).
+START_VEL_SCALE = (1.0, 1.15)
 # control steps over which a path's end velocity is measured (0.2 s) for its continuation (extend_path)
 END_VELOCITY_FRAMES = 6
 
@@ -181,7 +187,8 @@ def rollout_env_config(env_config: EnvConfig, n_frames: int, max_lead: float | N
     observed path waits for a humanoid that falls more than `max_lead` behind (default MAX_LEAD; 0: off)."""
     return dataclasses.replace(env_config, episode_steps=n_frames, fallen_init_prob=0.0, perturb_init_prob=0.0,
                                max_deviation=1e9, max_lead=MAX_LEAD if max_lead is None else max_lead,
-                               init_sampling="frame", rest_start_vel_scale=REST_START_VEL_SCALE)
+                               init_sampling="frame", rest_start_vel_scale=REST_START_VEL_SCALE,
+                               start_vel_scale_min=START_VEL_SCALE[0], start_vel_scale_max=START_VEL_SCALE[1])
 
 
 @lru_cache(maxsize=8)
