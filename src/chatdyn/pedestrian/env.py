@@ -79,7 +79,7 @@ class EnvConfig:
     # the PD action space (humanoid.pd_action_map): "range" = the joint ranges' middles (every policy
     # trained up to session 10), "pose" = a relaxed standing pose at action 0
     pd_offset: str = "range"
-    # Executor only (1 = off, as in training): a path that starts at rest (start_is_at_rest) starts
+    # Executor only (1 = off, as in training): a path that starts at rest (start_velocity_scale) starts
     # from its reference frame with this share of the frame's velocities. The start frames are walks;
     # at full speed a pedestrian meant to stand lurched ~0.45 m and fell more often (see
     # executor.REST_START_VEL_SCALE).
@@ -116,26 +116,16 @@ REST_SPEED = 0.3  # m/s: a path slower than this over its first REST_FRAMES fram
 REST_FRAMES = 10  # 1/3 s at 30 Hz
 
 
-def start_is_at_rest(path, hz: float, xp=jnp):
-    """Whether an executor path (L, 2) sampled at `hz` (the control rate) starts at rest; batches (..., L, 2)."""
-    k = min(REST_FRAMES, path.shape[-2] - 1)
-    return xp.linalg.norm(path[..., k, :] - path[..., 0, :], axis=-1) < REST_SPEED * k / hz
-
-
-def scales_start_velocity(cfg: EnvConfig) -> bool:
-    """Whether executor starts scale their frame's velocities (start_velocity_scale is not 1)."""
-    return (cfg.rest_start_vel_scale, cfg.start_vel_scale_min, cfg.start_vel_scale_max) != (1.0, 1.0, 1.0)
-
-
 def start_velocity_scale(path, qvel, cfg: EnvConfig, xp=jnp):
     """The factor on an executor start frame's velocities qvel (..., nv) for its path (..., L, 2), shape (..., 1):
-    rest_start_vel_scale where the path starts at rest, else the path's speed over its first REST_FRAMES
-    frames divided by the frame's root speed, clipped to [start_vel_scale_min, start_vel_scale_max]."""
+    rest_start_vel_scale where the path starts at rest (slower than REST_SPEED over its first REST_FRAMES
+    frames), else the path's speed over those frames divided by the frame's root speed, clipped to
+    [start_vel_scale_min, start_vel_scale_max]. All three at 1 (the defaults) give exactly 1."""
     k = min(REST_FRAMES, path.shape[-2] - 1)
-    path_speed = xp.linalg.norm(path[..., k, :] - path[..., 0, :], axis=-1) * cfg.control_hz / k
+    dist = xp.linalg.norm(path[..., k, :] - path[..., 0, :], axis=-1)  # m covered in the first k frames
     frame_speed = xp.maximum(xp.linalg.norm(qvel[..., :2], axis=-1), 1e-3)
-    moving = xp.clip(path_speed / frame_speed, cfg.start_vel_scale_min, cfg.start_vel_scale_max)
-    scale = xp.where(start_is_at_rest(path, cfg.control_hz, xp), cfg.rest_start_vel_scale, moving)
+    moving = xp.clip(dist * cfg.control_hz / k / frame_speed, cfg.start_vel_scale_min, cfg.start_vel_scale_max)
+    scale = xp.where(dist < REST_SPEED * k / cfg.control_hz, cfg.rest_start_vel_scale, moving)
     return scale[..., None]
 
 
@@ -334,8 +324,7 @@ class PedestrianEnv:
             c, s = jnp.cos(want - yaw), jnp.sin(want - yaw)
             rz = jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
             qvel = qvel.at[:3].set(rz @ qvel[:3])  # angular part is in the pelvis frame: unchanged
-            if scales_start_velocity(self.cfg):
-                qvel = start_velocity_scale(path, qvel, self.cfg) * qvel
+            qvel = start_velocity_scale(path, qvel, self.cfg) * qvel
             yaw = want
         else:
             local, _ = random_path(k_path, self.cfg, self.path_len, self.dt)

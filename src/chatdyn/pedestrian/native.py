@@ -36,7 +36,7 @@ from chatdyn.errors import ChatDynError, PlanError
 from chatdyn.pedestrian import features as Fe
 from chatdyn.pedestrian import humanoid as H
 from chatdyn.pedestrian.env import (PHYSICS_FIELDS, EnvConfig, advance_reference_clock, body_velocities, physics_model,
-                                   scales_start_velocity, start_velocity_scale)
+                                   start_velocity_scale)
 
 _BAD_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
                  mujoco.mjtWarning.mjWARN_BADQACC)
@@ -147,8 +147,7 @@ def start_states(env: NativeEnv, paths: np.ndarray, keys: jax.Array) -> tuple[np
         qpos[i, :2] = path[0]
         c, s = np.cos(want - yaw), np.sin(want - yaw)
         qvel[i, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ qvel[i, :3]
-    if scales_start_velocity(env.cfg):
-        qvel *= start_velocity_scale(np.asarray(paths, np.float64), qvel, env.cfg, np)
+    qvel *= start_velocity_scale(np.asarray(paths, np.float64), qvel, env.cfg, np)
     return qpos, qvel
 
 
