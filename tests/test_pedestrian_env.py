@@ -1,5 +1,7 @@
 """Pedestrian MJX env: model facts, path generator, velocities, and one shared compiled reset/step."""
 
+import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -11,7 +13,7 @@ from mujoco import mjx
 from chatdyn.map import data_dir
 from chatdyn.pedestrian import features as Fe
 from chatdyn.pedestrian import humanoid as H
-from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv, body_velocities, physics_model, random_path
+from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv, body_velocities, physics_model, random_path, select_data
 
 HAVE_DATA = (data_dir() / "motions").exists()
 
@@ -118,6 +120,12 @@ def test_init_sampling_clip_starts_every_clip_alike():
         PedestrianEnv(lib, EnvConfig(init_sampling="speed"))
 
 
+@functools.cache
+def batched_step(env):
+    """One jitted batched step per env, shared by the tests that step the fixture's states again."""
+    return jax.jit(jax.vmap(env.step))
+
+
 @pytest.fixture(scope="session")
 def compiled_env():
     from chatdyn.pedestrian.motion.library import load_default_library
@@ -186,7 +194,7 @@ def test_starts_clear_the_floor_and_velocities_stay_clipped(compiled_env):
 @pytest.mark.skipif(not HAVE_DATA, reason="shared motion data not present")
 def test_blown_up_step_is_frozen_counted_and_ends_the_episode(compiled_env):
     env, _, states = compiled_env
-    step = jax.jit(jax.vmap(env.step))
+    step = batched_step(env)
     s = states[3]
     a = np.zeros((8, env.action_size), np.float32)
     a[0, 5] = np.nan  # a NaN PD target makes the physics of env 0 non-finite
@@ -195,6 +203,35 @@ def test_blown_up_step_is_frozen_counted_and_ends_the_episode(compiled_env):
     assert np.all(np.asarray(s2.metrics["blown_up"][1:]) == 0)
     np.testing.assert_array_equal(np.asarray(s2.pipeline_state.qpos[0]), np.asarray(s.pipeline_state.qpos[0]))
     assert np.isfinite(np.asarray(s2.obs)).all() and np.isfinite(np.asarray(s2.reward)).all()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not HAVE_DATA, reason="shared motion data not present")
+def test_select_data_picks_public_fields_per_env_and_takes_internals_from_the_second(compiled_env):
+    _, _, states = compiled_env
+    a, b = states[0].pipeline_state, states[5].pipeline_state
+    pred = jnp.asarray([True, False] * 4)
+    out = select_data(pred, a, b)
+    for name in ("qpos", "qvel", "xpos", "xquat", "ctrl", "qacc_warmstart", "time"):
+        want = np.where(np.asarray(pred).reshape((8,) + (1,) * (getattr(a, name).ndim - 1)), getattr(a, name), getattr(b, name))
+        np.testing.assert_array_equal(np.asarray(getattr(out, name)), want, err_msg=name)
+    assert not np.array_equal(np.asarray(a.qpos[0]), np.asarray(b.qpos[0]))  # the check above can tell them apart
+    for x, y in zip(jax.tree_util.tree_leaves(out._impl), jax.tree_util.tree_leaves(b._impl)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # why that is safe: a step does not read the internals it is given - it recomputes them (here they are
+    # another state's, every float NaN: any read would poison the result)
+    env, _, _ = compiled_env
+    step = batched_step(env)
+    s = states[5]
+    poisoned = jax.tree_util.tree_map(lambda x: jnp.full_like(x, jnp.nan) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+                                      states[0].pipeline_state._impl)
+    mixed = dataclasses.replace(s, pipeline_state=s.pipeline_state.replace(_impl=poisoned))
+    act = 0.2 * jax.random.normal(jax.random.PRNGKey(11), (8, env.action_size))
+    ref, got = step(s, act), step(mixed, act)
+    for name in ("qpos", "qvel", "xpos", "qacc_warmstart"):
+        np.testing.assert_allclose(np.asarray(getattr(got.pipeline_state, name)),
+                                   np.asarray(getattr(ref.pipeline_state, name)), rtol=0, atol=1e-6, err_msg=name)
+    np.testing.assert_allclose(np.asarray(got.obs), np.asarray(ref.obs), rtol=0, atol=1e-5)
 
 
 def test_reference_clock_waits_for_a_humanoid_that_falls_behind():

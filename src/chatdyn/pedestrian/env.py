@@ -129,6 +129,18 @@ def start_velocity_scale(path, qvel, cfg: EnvConfig, xp=jnp):
     return scale[..., None]
 
 
+def select_data(pred: jax.Array, if_true: mjx.Data, if_false: mjx.Data) -> mjx.Data:
+    """where(pred, if_true, if_false) over the public fields of (batched) physics data; pred has the
+    batch shape. The solver's internals (`_impl`: constraint Jacobian, mass matrix, contacts, 70 % of the
+    bytes) come from if_false: every step recomputes them from the public fields, so selecting them as
+    well would only move memory on every control step."""
+    def pick(a, b):
+        return jnp.where(pred.reshape(pred.shape + (1,) * (a.ndim - pred.ndim)), a, b)
+
+    public = jax.tree_util.tree_map(pick, if_true.replace(_impl=None), if_false.replace(_impl=None))
+    return public.replace(_impl=if_false._impl)
+
+
 def path_len_of(cfg: EnvConfig) -> int:
     """Points of an episode's path: every control step plus the observation's look-ahead."""
     return cfg.episode_steps + cfg.traj_points * cfg.traj_stride + 2
@@ -364,7 +376,7 @@ class PedestrianEnv:
                | (jnp.max(jnp.abs(d.qvel)) > cfg.blowup_qvel))
         # a blown-up simulation must not poison the batch (rewards, statistics, gradients): keep the
         # last good state; the episode ends here
-        d = jax.tree_util.tree_map(lambda new, old: jnp.where(bad, old, new), d, state.pipeline_state)
+        d = select_data(bad, state.pipeline_state, d)
         t = state.info["t"] + 1
         path = state.info["path"]
         p_ref = path[jnp.clip(t, 0, self.path_len - 1)]
@@ -395,4 +407,4 @@ def make_env(config: EnvConfig = EnvConfig(), library: MotionLibrary | None = No
 
 
 __all__ = ["EnvConfig", "State", "PedestrianEnv", "make_env", "PHYSICS_FIELDS", "physics_model", "random_path",
-           "path_len_of", "body_velocities", "advance_reference_clock"]
+           "path_len_of", "body_velocities", "advance_reference_clock", "select_data"]

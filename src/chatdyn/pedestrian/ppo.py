@@ -43,7 +43,7 @@ import optax
 from chatdyn import parallel as par
 from chatdyn.errors import ChatDynError
 from chatdyn.pedestrian import amp
-from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv, make_env
+from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv, make_env, select_data
 from chatdyn.rl import checkpoint, normalize
 from chatdyn.rl.networks import make_mlp
 
@@ -502,7 +502,9 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
                 tr["z"] = s.info["z"]
             done = (s2.done > 0) | ~valid
             pick = lambda new, fresh: jnp.where(done.reshape((-1,) + (1,) * (new.ndim - 1)), fresh, new)  # noqa: E731
-            s3 = jax.tree_util.tree_map(pick, s2, pool)
+            s3 = jax.tree_util.tree_map(pick, dataclasses.replace(s2, pipeline_state=None),
+                                        dataclasses.replace(pool, pipeline_state=None))
+            s3 = dataclasses.replace(s3, pipeline_state=select_data(done, pool.pipeline_state, s2.pipeline_state))
             h3 = pick(h2, pool_hist)
             return (s3, h3), tr
 
