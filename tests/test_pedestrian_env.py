@@ -208,7 +208,7 @@ def test_blown_up_step_is_frozen_counted_and_ends_the_episode(compiled_env):
 @pytest.mark.slow
 @pytest.mark.skipif(not HAVE_DATA, reason="shared motion data not present")
 def test_select_data_picks_public_fields_per_env_and_takes_internals_from_the_second(compiled_env):
-    _, _, states = compiled_env
+    env, _, states = compiled_env
     a, b = states[0].pipeline_state, states[5].pipeline_state
     pred = jnp.asarray([True, False] * 4)
     out = select_data(pred, a, b)
@@ -220,7 +220,6 @@ def test_select_data_picks_public_fields_per_env_and_takes_internals_from_the_se
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     # why that is safe: a step does not read the internals it is given - it recomputes them (here they are
     # another state's, every float NaN: any read would poison the result)
-    env, _, _ = compiled_env
     step = batched_step(env)
     s = states[5]
     poisoned = jax.tree_util.tree_map(lambda x: jnp.full_like(x, jnp.nan) if jnp.issubdtype(x.dtype, jnp.floating) else x,

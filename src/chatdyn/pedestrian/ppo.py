@@ -502,6 +502,7 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
                 tr["z"] = s.info["z"]
             done = (s2.done > 0) | ~valid
             pick = lambda new, fresh: jnp.where(done.reshape((-1,) + (1,) * (new.ndim - 1)), fresh, new)  # noqa: E731
+            # the physics data through select_data, which leaves out the solver internals every step recomputes
             s3 = jax.tree_util.tree_map(pick, dataclasses.replace(s2, pipeline_state=None),
                                         dataclasses.replace(pool, pipeline_state=None))
             s3 = dataclasses.replace(s3, pipeline_state=select_data(done, pool.pipeline_state, s2.pipeline_state))
