@@ -38,7 +38,7 @@ deps-browser:
 	else echo "note: chromium not found (install it to run the browser viewer test); that test will be skipped"; fi
 
 test: $(STAMP) deps-browser
-	$(PY) -m pytest -q -n 2 --timeout 900
+	$(PY) -m pytest -q -n 2 --timeout 900 --durations=15
 
 clean:
 	rm -rf $(VENV) build *.egg-info src/*.egg-info

@@ -11,3 +11,16 @@ if os.environ.get("CI") and not (data_dir() / "SOURCES.md").exists():
 # Tests leave JAX's compilation cache alone (CLI commands run in-process would otherwise switch it on
 # for the rest of the worker); tests/test_compile_cache.py checks it in subprocesses.
 os.environ.setdefault("CHATDYN_COMPILE_CACHE", "off")
+
+
+# Tests marked slow compile MJX training steps; on a loaded CI machine they ran 3-7x their local time (one passed the
+# suite-wide 900 s at 809 s for its first stage's compile), so they get a longer limit unless they set their own.
+SLOW_TIMEOUT_S = 2700
+
+
+def pytest_collection_modifyitems(config, items):
+    import pytest
+
+    for item in items:
+        if item.get_closest_marker("slow") and not item.get_closest_marker("timeout"):
+            item.add_marker(pytest.mark.timeout(SLOW_TIMEOUT_S))

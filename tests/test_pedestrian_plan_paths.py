@@ -41,6 +41,7 @@ def test_planner_paths_are_deterministic_walkable_paths():
         planner_paths(0, 120)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not (data_dir() / "motions").exists(), reason="shared motion data not present")
 def test_env_draws_training_paths_from_the_pool():
     from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv, path_len_of

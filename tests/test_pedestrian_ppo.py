@@ -143,6 +143,7 @@ def test_task_weight_ramps_in():
     assert ppo.config_from_dict({"w_task": 0.5}).task_warmup == 0
 
 
+@pytest.mark.slow
 def test_disc_replay_ring_fills_one_slot_per_iteration():
     import dataclasses
 
