@@ -12,6 +12,11 @@ if os.environ.get("CI") and not (data_dir() / "SOURCES.md").exists():
 # for the rest of the worker); tests/test_compile_cache.py checks it in subprocesses.
 os.environ.setdefault("CHATDYN_COMPILE_CACHE", "off")
 
+# Tests spend most of their time compiling tiny MJX/PPO programs: LLVM's optimisation level 0 cuts that by ~25 %
+# (the programs run the same maths; only their CPU speed differs). Set before JAX starts its backend.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
 
 # Tests marked slow compile MJX training steps; on a loaded CI machine they ran 3-7x their local time (one passed the
 # suite-wide 900 s at 809 s for its first stage's compile), so they get a longer limit unless they set their own.

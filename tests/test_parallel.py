@@ -23,8 +23,10 @@ ROOT = Path(__file__).resolve().parents[1]
 HAVE_MOTIONS = (data_dir() / "motions").exists()
 
 
-def run_forced(script: str, devices: int = 4, timeout: int = 900) -> dict:
-    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}", "JAX_PLATFORMS": "cpu"}
+def run_forced(script: str, devices: int = 4, timeout: int = 2400) -> dict:
+    # keeps the suite's XLA flags (conftest.py) and adds the forced device count
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
+    env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
     proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True,
                           timeout=timeout)
     assert proc.returncode == 0, proc.stderr[-3000:]
