@@ -13,7 +13,8 @@ if os.environ.get("CI") and not (data_dir() / "SOURCES.md").exists():
 os.environ.setdefault("CHATDYN_COMPILE_CACHE", "off")
 
 # Tests spend most of their time compiling tiny MJX/PPO programs: LLVM's optimisation level 0 cuts that by ~25 %
-# (the programs run the same maths; only their CPU speed differs). Set before JAX starts its backend.
+# (the same XLA programs, only LLVM's machine-code optimisation is skipped: results agree to rounding, the CPU code
+# runs slower). Set before JAX starts its backend.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
