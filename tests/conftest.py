@@ -2,6 +2,8 @@
 
 import os
 
+import pytest
+
 from chatdyn.map import data_dir
 
 # On CI the shared data must be there: a missing folder would otherwise turn data tests into skips.
@@ -25,8 +27,6 @@ SLOW_TIMEOUT_S = 2700
 
 
 def pytest_collection_modifyitems(config, items):
-    import pytest
-
     for item in items:
         if item.get_closest_marker("slow") and not item.get_closest_marker("timeout"):
             item.add_marker(pytest.mark.timeout(SLOW_TIMEOUT_S))

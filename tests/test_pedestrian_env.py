@@ -13,7 +13,8 @@ from mujoco import mjx
 from chatdyn.map import data_dir
 from chatdyn.pedestrian import features as Fe
 from chatdyn.pedestrian import humanoid as H
-from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv, body_velocities, physics_model, random_path, select_data
+from chatdyn.pedestrian.env import (EnvConfig, PedestrianEnv, body_velocities, physics_model, random_path, select_data,
+                                    select_state)
 
 HAVE_DATA = (data_dir() / "motions").exists()
 
@@ -218,6 +219,10 @@ def test_select_data_picks_public_fields_per_env_and_takes_internals_from_the_se
     assert not np.array_equal(np.asarray(a.qpos[0]), np.asarray(b.qpos[0]))  # the check above can tell them apart
     for x, y in zip(jax.tree_util.tree_leaves(out._impl), jax.tree_util.tree_leaves(b._impl)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # select_state: the same per-env choice for every other field of the env state
+    st = select_state(pred, states[0], states[5])
+    np.testing.assert_array_equal(np.asarray(st.obs), np.where(np.asarray(pred)[:, None], states[0].obs, states[5].obs))
+    np.testing.assert_array_equal(np.asarray(st.pipeline_state.qpos), np.asarray(out.qpos))
     # why that is safe: a step does not read the internals it is given - it recomputes them (here they are
     # another state's, every float NaN: any read would poison the result)
     step = batched_step(env)

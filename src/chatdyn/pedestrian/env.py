@@ -17,7 +17,7 @@ Stability (MJX runs few Newton iterations for speed):
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import jax
 import jax.numpy as jnp
@@ -129,16 +129,26 @@ def start_velocity_scale(path, qvel, cfg: EnvConfig, xp=jnp):
     return scale[..., None]
 
 
+def where_batch(pred: jax.Array, a: jax.Array, b) -> jax.Array:
+    """jnp.where(pred, a, b) with pred of the batch's leading shape, broadcast over a's other axes."""
+    return jnp.where(pred.reshape(pred.shape + (1,) * (a.ndim - pred.ndim)), a, b)
+
+
 def select_data(pred: jax.Array, if_true: mjx.Data, if_false: mjx.Data) -> mjx.Data:
     """where(pred, if_true, if_false) over the public fields of (batched) physics data; pred has the
     batch shape. The solver's internals (`_impl`: constraint Jacobian, mass matrix, contacts, 70 % of the
     bytes) come from if_false: every step recomputes them from the public fields, so selecting them as
     well would only move memory on every control step."""
-    def pick(a, b):
-        return jnp.where(pred.reshape(pred.shape + (1,) * (a.ndim - pred.ndim)), a, b)
-
-    public = jax.tree_util.tree_map(pick, if_true.replace(_impl=None), if_false.replace(_impl=None))
+    public = jax.tree_util.tree_map(lambda a, b: where_batch(pred, a, b), if_true.replace(_impl=None),
+                                    if_false.replace(_impl=None))
     return public.replace(_impl=if_false._impl)
+
+
+def select_state(pred: jax.Array, if_true: State, if_false: State) -> State:
+    """select_data's where over (batched) env states: every field, the physics data by select_data."""
+    rest = jax.tree_util.tree_map(lambda a, b: where_batch(pred, a, b), replace(if_true, pipeline_state=None),
+                                  replace(if_false, pipeline_state=None))
+    return replace(rest, pipeline_state=select_data(pred, if_true.pipeline_state, if_false.pipeline_state))
 
 
 def path_len_of(cfg: EnvConfig) -> int:
@@ -407,4 +417,4 @@ def make_env(config: EnvConfig = EnvConfig(), library: MotionLibrary | None = No
 
 
 __all__ = ["EnvConfig", "State", "PedestrianEnv", "make_env", "PHYSICS_FIELDS", "physics_model", "random_path",
-           "path_len_of", "body_velocities", "advance_reference_clock", "select_data"]
+           "path_len_of", "body_velocities", "advance_reference_clock", "select_data", "select_state", "where_batch"]

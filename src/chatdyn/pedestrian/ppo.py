@@ -43,7 +43,7 @@ import optax
 from chatdyn import parallel as par
 from chatdyn.errors import ChatDynError
 from chatdyn.pedestrian import amp
-from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv, make_env, select_data
+from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv, make_env, select_state, where_batch
 from chatdyn.rl import checkpoint, normalize
 from chatdyn.rl.networks import make_mlp
 
@@ -501,12 +501,9 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
             if skill:  # the latent that chose this action (the window it produced is scored against it)
                 tr["z"] = s.info["z"]
             done = (s2.done > 0) | ~valid
-            pick = lambda new, fresh: jnp.where(done.reshape((-1,) + (1,) * (new.ndim - 1)), fresh, new)  # noqa: E731
-            # the physics data through select_data, which leaves out the solver internals every step recomputes
-            s3 = jax.tree_util.tree_map(pick, dataclasses.replace(s2, pipeline_state=None),
-                                        dataclasses.replace(pool, pipeline_state=None))
-            s3 = dataclasses.replace(s3, pipeline_state=select_data(done, pool.pipeline_state, s2.pipeline_state))
-            h3 = pick(h2, pool_hist)
+            # fresh episodes where one ended (select_state leaves out the solver internals every step recomputes)
+            s3 = select_state(done, pool, s2)
+            h3 = where_batch(done, pool_hist, h2)
             return (s3, h3), tr
 
         (env_state, win), traj = jax.lax.scan(one, (env_state, hist["win"]), jax.random.split(k_act, T))
