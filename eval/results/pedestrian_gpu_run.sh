@@ -4,12 +4,14 @@
 #                                                        # commit the checkpoint with git add -f so it travels)
 #   TRAIN_ARGS="--task-warmup 150" ...  # extra train_pedestrian.py options
 #   Hierarchical control (two stages; each stage's $OUT/ckpt goes to its own train/checkpoints/ folder). The skill
-#   lineage of session 14 trains in CG 3 physics (--env solver=cg --env solver_iterations=3) from a standing-pose PD
-#   offset; continue it with the same options (a resumed run keeps its checkpoint's config):
+#   lineage of session 14 trains in CG 3 physics from a standing-pose PD offset, line search 2 since session 21; continue
+#   it with all of these options every call (a resumed run's config is --config full plus this call's options, not the
+#   checkpoint's: a dropped option reverts to its default):
 #   RESUME=1 CKPT_SRC=train/checkpoints/pedestrian_skill_cg TRAIN_ARGS="--hierarchy skill --disc-replay 16 --env init_sampling=clip
-#     --set expert_sampling=mixed --env pd_offset=pose --env solver=cg --env solver_iterations=3" ... 7.4
-#   then the high level over its export ($OUT/policy.msgpack of a skill call, copied to LOW):
-#   TRAIN_ARGS="--hierarchy high --low-level LOW --env pd_offset=pose --env solver=cg --env solver_iterations=3" EVAL=1 ... 8
+#     --set expert_sampling=mixed --env pd_offset=pose --env solver=cg --env solver_iterations=3 --env ls_iterations=2" ... 7
+#   then the high level over its export ($OUT/policy.msgpack of a skill call, copied to LOW), in the same physics:
+#   TRAIN_ARGS="--hierarchy high --low-level LOW --env pd_offset=pose --env solver=cg --env solver_iterations=3
+#     --env ls_iterations=2" EVAL=1 ... 8
 #   Baselines: TRAIN_ARGS="--no-amp" (PPO without AMP); no TRAIN_ARGS = plain AMP with direct PD targets.
 #   Against discriminator dominance: add "--disc-replay 16" (AMP replay of past policy windows).
 #   Expert windows drawn per clip instead of per frame (runs as likely as the long walks): "--set expert_sampling=clip";
