@@ -54,6 +54,10 @@ def test_physics_overrides_apply_to_a_copy():
     from chatdyn.pedestrian.native import mj_model_for
     n = mj_model_for(EnvConfig(timestep=1 / 90))
     assert abs(n.opt.timestep - 1 / 90) < 1e-9 and n.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
+    # C MuJoCo's line search runs at least 4 iterations (its CG at 2 sinks the feet twice as deep as MJX's)
+    cg2 = EnvConfig(solver="cg", solver_iterations=3, ls_iterations=2)
+    assert (physics_model(cg2).opt.ls_iterations, mj_model_for(cg2).opt.ls_iterations) == (2, 4)
+    assert mj_model_for(EnvConfig(ls_iterations=6)).opt.ls_iterations == 6
     with pytest.raises(ValueError, match="EnvConfig.solver: 'pgs'"):
         physics_model(EnvConfig(solver="pgs"))
 

@@ -19,6 +19,10 @@ Differences between C MuJoCo and MJX:
   1 mm of the deepest one (mjx collision_convex.plane_convex), C MuJoCo every penetrating corner. A tilted
   foot touching down gets one contact in MJX and two in C, so open-loop trajectories part from the first
   foot contact on (tens of mm after 0.5 s); closed-loop following error is what the tests compare.
+* The line searches differ: at 2 iterations C MuJoCo's CG lets the feet sink about twice as deep as MJX's
+  (PD replay of the clips, p99 penetration 119 vs 63 mm; eval/results/pedestrian_runs.md, session 22), at 4
+  43 mm. So this backend runs at least NATIVE_MIN_LS_ITERATIONS line-search iterations, whatever the policy
+  trained with (the model's own setting is 4: only reduced-physics configs change).
 """
 
 from __future__ import annotations
@@ -37,6 +41,8 @@ from chatdyn.pedestrian import features as Fe
 from chatdyn.pedestrian import humanoid as H
 from chatdyn.pedestrian.env import (PHYSICS_FIELDS, EnvConfig, advance_reference_clock, body_velocities, physics_model,
                                    start_velocity_scale)
+
+NATIVE_MIN_LS_ITERATIONS = 4  # see the module doc: fewer let C MuJoCo's contacts go softer than MJX's
 
 _BAD_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
                  mujoco.mjtWarning.mjWARN_BADQACC)
@@ -67,6 +73,7 @@ def mj_model_for(cfg: EnvConfig) -> mujoco.MjModel:
 @lru_cache(maxsize=8)
 def _mj_model(physics: tuple) -> mujoco.MjModel:
     m = physics_model(EnvConfig(**dict(zip(PHYSICS_FIELDS, physics))))
+    m.opt.ls_iterations = max(int(m.opt.ls_iterations), NATIVE_MIN_LS_ITERATIONS)
     m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
     return m
 
