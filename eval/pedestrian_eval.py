@@ -34,6 +34,10 @@ Any weight file written by `train/train_pedestrian.py --export`, or a training c
   99th percentile). Rollout frames count until a path's first fall; the reference clips' feet are
   placed by MuJoCo forward kinematics of their poses, as a yardstick for sliding (kinematic clips
   hover over or dip into the floor by a few mm, so their penetration is no physics figure).
+* E_f's budget (error_budget): the share of the summed frame error on fallen paths (a fallen body stays
+  down while its path goes on) and in the first 3 s of upright paths that start at 2 m/s or faster (the
+  executor starts from walking frames at 1.35-1.84 m/s, so these begin behind), the upright paths'
+  E_f after their first 3 s, and start-speed bins with both parts: what a better policy has to fix.
 """
 
 from __future__ import annotations
@@ -54,6 +58,11 @@ CONTACT_HEIGHT = 0.005  # m: a sole corner this close to the floor touches it (t
 FEET = ("right_foot", "left_foot")
 PAPER_EF = {"paper: ours": 0.124, "paper: PACER": 0.122, "paper: PACER+": 0.128}
 SPEED_BINS = (0.0, 1.0, 1.5, 2.0, 2.5, float("inf"))  # m/s of a path's mean speed: where falls and lag come from
+# E_f's budget (error_budget): paths by their start speed (over the env's REST_FRAMES), the start's share
+# being its first START_S seconds; starts at FAST_START or above begin faster than the walking start frames
+START_BINS = (0.0, 1.0, 2.0, 2.5, float("inf"))
+START_S = 3.0
+FAST_START = 2.0
 GAIT_WINDOW = 90  # frames (3 s: several steps) of a cadence sample
 GAIT_MIN_SPEED = 0.3  # m/s: slower windows have no gait to count
 STEP_HYSTERESIS = 0.03  # m: the fore-aft gap between the feet must pass +-3 cm for a step to count
@@ -145,6 +154,34 @@ def by_speed(paths: np.ndarray, ef: np.ndarray, fell: np.ndarray) -> list[dict]:
         rows.append({"lo": lo, "hi": hi, "paths": int(m.sum()), "falls": int(fell[m].sum()),
                      "E_f": float(ef[m].mean()) if m.any() else None})
     return rows
+
+
+def start_speeds(paths: np.ndarray) -> np.ndarray:
+    """(n,) m/s: each path's mean speed over its first REST_FRAMES steps (what the executor's start reads)."""
+    from chatdyn.pedestrian.env import REST_FRAMES
+
+    k = min(REST_FRAMES, paths.shape[1] - 1)
+    return np.linalg.norm(paths[:, k] - paths[:, 0], axis=-1) * FPS / k
+
+
+def error_budget(paths: np.ndarray, ef: np.ndarray, fell: np.ndarray) -> dict:
+    """Where E_f's summed frame error comes from: shares on fallen paths and on the first START_S seconds
+    of upright paths that start at FAST_START or faster; upright E_f after the start (steady following);
+    and per START_BINS bin of start speed: paths, falls, upright E_f over the start and after it."""
+    n0 = min(int(round(START_S * FPS)), ef.shape[1])
+    v0, up, total = start_speeds(paths), ~fell, max(float(ef.sum()), 1e-12)
+
+    def mean(x):
+        return float(x.mean()) if x.size else None
+
+    rows = []
+    for lo, hi in zip(START_BINS[:-1], START_BINS[1:]):
+        m = (v0 >= lo) & (v0 < hi)
+        rows.append({"lo": lo, "hi": hi, "paths": int(m.sum()), "falls": int((m & fell).sum()),
+                     "E_f_start": mean(ef[m & up, :n0]), "E_f_after": mean(ef[m & up, n0:])})
+    fast = up & (v0 >= FAST_START)
+    return {"fallen_share": float(ef[fell].sum()) / total, "fast_start_share": float(ef[fast, :n0].sum()) / total,
+            "E_f_upright_after_start": mean(ef[up, n0:]), "start_s": n0 / FPS, "by_start_speed": rows}
 
 
 def path_distance(points: np.ndarray, path: np.ndarray) -> np.ndarray:
@@ -301,7 +338,7 @@ def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx") -> tupl
     gait = gait_summary(gait_samples(rec["xpos"][:, :n], upright))
     return {"foot": foot, "gait": gait, "E_f": float(ef.mean()), "E_path": float(ep.mean()), "E_f_no_fall": float(ef[~fell].mean()) if (~fell).any()
             else float("nan"), "fall_rate": float(fell.mean()), "paths": int(len(paths)), "frames": int(n),
-            "finite": finite, "by_speed": by_speed(paths, ef, fell)}, feats
+            "finite": finite, "by_speed": by_speed(paths, ef, fell), "budget": error_budget(paths, ef, fell)}, feats
 
 
 def realism(feats: np.ndarray, ref: np.ndarray) -> dict:
@@ -387,6 +424,21 @@ def markdown(result: dict) -> str:
     for name, r in result["methods"].items():
         if r is not None and r.get("by_speed"):
             lines.append(f"| {name} | " + " | ".join(f"{b['falls']} / {b['paths']}, {fmt(b['E_f'])}" for b in r["by_speed"]) + " |")
+    budgets = [(n, r["budget"]) for n, r in result["methods"].items() if r is not None and r.get("budget")]
+    if budgets:
+        b0 = budgets[0][1]
+        lines += ["", f"Where E_f comes from (held-out paths by their start speed; falls / paths, upright E_f in m over "
+                      f"the first {b0['start_s']:g} s / after). Shares of the summed frame error: on fallen paths, and in "
+                      f"the first {b0['start_s']:g} s of upright paths starting at >= {FAST_START:g} m/s:", "",
+                  "| Method | fallen share | fast-start share | upright E_f after start | "
+                  + " | ".join(f"start {lo:g}-{hi:g} m/s" if np.isfinite(hi) else f"start >= {lo:g} m/s"
+                               for lo, hi in zip(START_BINS[:-1], START_BINS[1:])) + " |",
+                  "|---|---|---|---|" + "---|" * (len(START_BINS) - 1)]
+        for name, b in budgets:
+            lines.append(f"| {name} | {fmt(100 * b['fallen_share'], 1)} % | {fmt(100 * b['fast_start_share'], 1)} % | "
+                         f"{fmt(b['E_f_upright_after_start'])} | " + " | ".join(
+                             f"{r['falls']} / {r['paths']}, {fmt(r['E_f_start'])} / {fmt(r['E_f_after'])}"
+                             for r in b["by_start_speed"]) + " |")
     lines += ["", "Targets: E_f <= 0.10 m with fall rate <= 2 % over 10 s paths; FID better than both baselines.",
               "Kinetic-feature FID/Div are ours (see eval/pedestrian_eval.py), not comparable to the paper's numbers."]
     for name, r in result["methods"].items():

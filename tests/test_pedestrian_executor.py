@@ -156,7 +156,7 @@ def test_pedestrian_eval_tiny(tiny_policy, tmp_path):
     assert planned["paths"] == 3 and planned["frames"] == 61 and 0 <= planned["fall_rate"] <= 1
     assert planned["E_f"] >= planned["E_path"] - 1e-9
     md = out.with_suffix(".md").read_text()
-    assert "| Method | E_f (m)" in md and "not trained" in md and "by their mean speed" in md and "Planner's pedestrian paths: 3" in md
+    assert "| Method | E_f (m)" in md and "not trained" in md and "by their mean speed" in md and "Where E_f comes from" in md and "Planner's pedestrian paths: 3" in md
 
 
 def test_eval_metrics_on_known_inputs():
@@ -186,6 +186,20 @@ def test_eval_metrics_on_known_inputs():
     assert [(r["lo"], r["paths"], r["falls"]) for r in rows] == [(0.0, 1, 0), (1.0, 0, 0), (1.5, 2, 1), (2.0, 0, 0),
                                                                  (2.5, 0, 0)]
     assert rows[0]["E_f"] == pytest.approx(0.1) and rows[2]["E_f"] == pytest.approx(0.3) and rows[1]["E_f"] is None
+    # error_budget on 4 s paths: two start at 0.6 m/s (one fell), one at 2.4 m/s and lags 0.5 m for its first 3 s
+    t = np.arange(121)[:, None] / 30.0
+    paths = np.stack([np.hstack([0.6 * t, 0 * t]), np.hstack([0.6 * t, 0 * t]), np.hstack([2.4 * t, 0 * t])])
+    ef = np.full((3, 121), 0.1)
+    ef[1] = 2.0
+    ef[2, :90] = 0.5
+    b = pe.error_budget(paths, ef, np.array([False, True, False]))
+    total = 0.1 * 121 + 2.0 * 121 + 0.5 * 90 + 0.1 * 31
+    assert b["fallen_share"] == pytest.approx(2.0 * 121 / total) and b["fast_start_share"] == pytest.approx(45 / total)
+    assert b["E_f_upright_after_start"] == pytest.approx(0.1) and b["start_s"] == pytest.approx(3.0)
+    slow, _, fast, top = b["by_start_speed"]
+    assert (slow["paths"], slow["falls"], fast["paths"], fast["falls"], top["paths"]) == (2, 1, 1, 0, 0)
+    assert slow["E_f_start"] == pytest.approx(0.1) and fast["E_f_start"] == pytest.approx(0.5)
+    assert fast["E_f_after"] == pytest.approx(0.1) and top["E_f_start"] is None
 
 
 def test_gait_and_feature_groups_on_known_motion():
