@@ -58,7 +58,7 @@ CONTACT_HEIGHT = 0.005  # m: a sole corner this close to the floor touches it (t
 FEET = ("right_foot", "left_foot")
 PAPER_EF = {"paper: ours": 0.124, "paper: PACER": 0.122, "paper: PACER+": 0.128}
 SPEED_BINS = (0.0, 1.0, 1.5, 2.0, 2.5, float("inf"))  # m/s of a path's mean speed: where falls and lag come from
-# E_f's budget (error_budget): paths by their start speed (over the env's REST_FRAMES), the start's share
+# E_f's budget (error_budget): paths by their start speed (env.start_speed), the start's share
 # being its first START_S seconds; starts at FAST_START or above begin faster than the walking start frames
 START_BINS = (0.0, 1.0, 2.0, 2.5, float("inf"))
 START_S = 3.0
@@ -156,20 +156,14 @@ def by_speed(paths: np.ndarray, ef: np.ndarray, fell: np.ndarray) -> list[dict]:
     return rows
 
 
-def start_speeds(paths: np.ndarray) -> np.ndarray:
-    """(n,) m/s: each path's mean speed over its first REST_FRAMES steps (what the executor's start reads)."""
-    from chatdyn.pedestrian.env import REST_FRAMES
-
-    k = min(REST_FRAMES, paths.shape[1] - 1)
-    return np.linalg.norm(paths[:, k] - paths[:, 0], axis=-1) * FPS / k
-
-
 def error_budget(paths: np.ndarray, ef: np.ndarray, fell: np.ndarray) -> dict:
     """Where E_f's summed frame error comes from: shares on fallen paths and on the first START_S seconds
     of upright paths that start at FAST_START or faster; upright E_f after the start (steady following);
     and per START_BINS bin of start speed: paths, falls, upright E_f over the start and after it."""
+    from chatdyn.pedestrian.env import start_speed
+
     n0 = min(int(round(START_S * FPS)), ef.shape[1])
-    v0, up, total = start_speeds(paths), ~fell, max(float(ef.sum()), 1e-12)
+    v0, up, total = start_speed(paths, FPS, np), ~fell, max(float(ef.sum()), 1e-12)
 
     def mean(x):
         return float(x.mean()) if x.size else None

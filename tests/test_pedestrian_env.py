@@ -97,6 +97,20 @@ def test_random_paths_are_smooth_with_stops_and_turns():
     assert np.abs(yaw[:, -1] - yaw[:, 0]).max() > 1.0  # some turns
 
 
+def test_random_path_can_start_at_a_given_speed():
+    cfg = EnvConfig()
+    dt = 1 / 30
+    v0 = jnp.array([0.0, 1.2, 3.6])
+    pts, speeds = jax.jit(jax.vmap(lambda k, v: random_path(k, cfg, 90, dt, v)))(jax.random.split(jax.random.PRNGKey(1), 3),
+                                                                               v0)
+    np.testing.assert_allclose(np.asarray(speeds)[:, 0], v0, atol=1e-6)
+    first = np.linalg.norm(np.asarray(pts)[:, 1] - np.asarray(pts)[:, 0], axis=1) / dt
+    assert np.abs(first - np.asarray(v0)).max() < cfg.max_speed * dt / 0.8 + 1e-5  # eased toward the first target
+    _, s_default = random_path(jax.random.PRNGKey(1), cfg, 90, dt)
+    _, s_given = random_path(jax.random.PRNGKey(1), cfg, 90, dt, s_default[0])
+    np.testing.assert_allclose(s_given, s_default, atol=1e-6)  # starting at the first target is the default
+
+
 def test_heading_frame_features():
     q = jnp.array([np.cos(0.3), 0, 0, np.sin(0.3)])  # yaw 0.6
     assert abs(float(Fe.heading(q)) - 0.6) < 1e-6
@@ -123,6 +137,53 @@ def test_init_sampling_clip_starts_every_clip_alike():
     assert abs(shares["clip"] - 0.5) < 0.05  # half the clips are runs
     with pytest.raises(ValueError, match="init_sampling"):
         PedestrianEnv(lib, EnvConfig(init_sampling="speed"))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not HAVE_DATA, reason="shared motion data not present")
+def test_start_speed_ties_paths_to_start_frames():
+    import dataclasses
+
+    from chatdyn.pedestrian import native
+    from chatdyn.pedestrian.env import start_speed
+    from chatdyn.pedestrian.motion.library import load_default_library
+
+    lib = load_default_library(clips=("motions/isaaclab_amp/humanoid_walk.npz", "motions/isaaclab_amp/humanoid_run.npz"))
+    lib_speed = np.linalg.norm(np.asarray(lib.qvel)[:, :2], axis=1)
+    keys = jax.random.split(jax.random.PRNGKey(2), 32)
+    # training, "frame": a random path starts at its start frame's root speed; fallen starts at rest
+    cfg = EnvConfig(episode_steps=20, traj_points=4, fallen_init_prob=0.25, perturb_init_prob=0.0, init_sampling="clip",
+                    path_start_speed="frame")
+    first, frame_v, fallen = {}, {}, None
+    for mode in ("frame", "random"):
+        env = PedestrianEnv(lib, dataclasses.replace(cfg, path_start_speed=mode))
+        s = jax.jit(jax.vmap(env.reset))(keys)
+        path = np.asarray(s.info["path"])
+        first[mode] = np.linalg.norm(path[:, 1] - path[:, 0], axis=1) * 30
+        frame_v[mode] = np.linalg.norm(np.asarray(s.pipeline_state.qvel)[:, :2], axis=1)
+        fallen = np.asarray(s.info["fallen_start"])
+    # the first step eases toward the segment's target (<= max_speed) by dt / 0.8 s of the gap
+    assert np.abs(first["frame"] - frame_v["frame"]).max() < 4.0 / 24
+    assert fallen.any() and (first["frame"][fallen] < 0.15).all() and (frame_v["frame"][~fallen] > 3.0).any()
+    assert np.abs(first["random"] - frame_v["random"]).max() > 0.5  # the default draws them apart
+    with pytest.raises(ValueError, match="path_start_speed"):
+        PedestrianEnv(lib, EnvConfig(path_start_speed="fast"))
+    # executor, start_frame_match: the start frame by the path's start speed, the nearest frames if none is near
+    env = PedestrianEnv(lib, EnvConfig(fallen_init_prob=0.0, perturb_init_prob=0.0, start_frame_match=0.3))
+    t = np.arange(40)[:, None] / 30.0
+    want = np.array([0.5, 1.5, 3.5, 2.5] * 8)
+    paths = np.stack([np.hstack([v * t, 0 * t]) for v in want]).astype(np.float32)
+    np.testing.assert_allclose(np.asarray(start_speed(jnp.asarray(paths), 30.0)), want, rtol=1e-5)
+    idx = np.asarray(jax.jit(jax.vmap(lambda k, p: env._init_pose(jax.random.split(k, 3)[0],
+                                                                  start_speed(p, 30.0))[3]))(keys, paths))
+    got = lib_speed[idx]
+    assert (np.abs(got[1::4] - 1.5) <= 0.3).all() and (np.abs(got[2::4] - 3.5) <= 0.3).all()
+    np.testing.assert_allclose(got[0::4], lib_speed.min(), rtol=1e-5)  # 0.5: the slowest walk frame
+    np.testing.assert_allclose(got[3::4], lib_speed[lib_speed > 2.5].min(), rtol=1e-5)  # 2.5: the slowest run frame
+    assert len(set(idx[1::4].tolist())) > 3  # a draw among the near frames, not one frame
+    # the native executor's start draw is the env's, frame for frame
+    nat = native._matched_frame_index_fn(0.3, 30.0)(keys, np.asarray(lib.qvel, np.float32), paths)
+    np.testing.assert_array_equal(np.asarray(nat), idx)
 
 
 @functools.cache

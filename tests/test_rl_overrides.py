@@ -47,6 +47,10 @@ def test_training_scripts_reject_bad_overrides_before_training(tmp_path, capsys)
         _script("train_pedestrian").main(["--config", "tiny", "--ckpt", str(tmp_path / "p"), "--iterations", "1",
                                           "--env", "max_devation=3"])
     assert "max_devation" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a known field with a word the env does not know: one line, no traceback
+        _script("train_pedestrian").main(["--config", "tiny", "--ckpt", str(tmp_path / "p"), "--iterations", "1",
+                                          "--env", "path_start_speed=fast"])
+    assert "env config: path_start_speed 'fast'" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="uncaped_share"):
         _script("train_vehicle").main(["--config", "tiny", "--iterations", "10", "--set", "uncaped_share=0.3"])
     assert not (tmp_path / "p").exists()

@@ -128,6 +128,8 @@ def main(argv=None) -> int:
         ap.error(f"--devices {len(devices)}: {e}")
     except ChatDynError as e:
         ap.error(str(e))
+    except ValueError as e:  # the env's checks of its config's words (init_sampling, path_start_speed, pd_offset, ...)
+        ap.error(f"env config: {e}")
     if args.log:
         args.log.parent.mkdir(parents=True, exist_ok=True)
     logf = open(args.log, "a") if args.log else None

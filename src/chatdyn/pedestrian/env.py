@@ -90,6 +90,15 @@ class EnvConfig:
     # and the humanoid lags for its first seconds (see executor.START_VEL_SCALE).
     start_vel_scale_min: float = 1.0
     start_vel_scale_max: float = 1.0
+    # Training: a random path's start speed. "random" = its first segment's target, drawn apart from the start
+    # frame (a run frame may start a standing path, a walk frame a 3 m/s one); "frame" = the start frame's root
+    # speed (fallen starts: at rest), from which the path eases to its first target like any change of speed,
+    # so a running start meets a path it can hold. The executor's paths are given (start_frame_match).
+    path_start_speed: str = "random"
+    # Executor only (0 = off, as in training): draw the start frame among the library frames whose root speed
+    # is within this many m/s of the path's start speed (start_speed; the nearest frames if none is), not from
+    # all of them, so that a fast path starts from a run. Pairs with a policy trained with path_start_speed="frame".
+    start_frame_match: float = 0.0
 
 
 @jax.tree_util.register_dataclass
@@ -121,12 +130,25 @@ def start_velocity_scale(path, qvel, cfg: EnvConfig, xp=jnp):
     rest_start_vel_scale where the path starts at rest (slower than REST_SPEED over its first REST_FRAMES
     frames), else the path's speed over those frames divided by the frame's root speed, clipped to
     [start_vel_scale_min, start_vel_scale_max]. All three at 1 (the defaults) give exactly 1."""
-    k = min(REST_FRAMES, path.shape[-2] - 1)
-    dist = xp.linalg.norm(path[..., k, :] - path[..., 0, :], axis=-1)  # m covered in the first k frames
+    speed = start_speed(path, cfg.control_hz, xp)
     frame_speed = xp.maximum(xp.linalg.norm(qvel[..., :2], axis=-1), 1e-3)
-    moving = xp.clip(dist * cfg.control_hz / k / frame_speed, cfg.start_vel_scale_min, cfg.start_vel_scale_max)
-    scale = xp.where(dist < REST_SPEED * k / cfg.control_hz, cfg.rest_start_vel_scale, moving)
+    moving = xp.clip(speed / frame_speed, cfg.start_vel_scale_min, cfg.start_vel_scale_max)
+    scale = xp.where(speed < REST_SPEED, cfg.rest_start_vel_scale, moving)
     return scale[..., None]
+
+
+def start_speed(path, control_hz: float, xp=jnp):
+    """A path's (..., L, 2) at control_hz start speed (...,), m/s: its mean over the first REST_FRAMES steps."""
+    k = min(REST_FRAMES, path.shape[-2] - 1)
+    return xp.linalg.norm(path[..., k, :] - path[..., 0, :], axis=-1) * control_hz / k
+
+
+def start_frame_index(key: jax.Array, frame_speed: jax.Array, speed: jax.Array, margin: float) -> jax.Array:
+    """A library frame drawn uniformly among those whose root speed (frame_speed (F,)) is within `margin`
+    of `speed`, or the nearest ones when none is (EnvConfig.start_frame_match)."""
+    gap = jnp.abs(frame_speed - speed)
+    near = gap <= jnp.maximum(margin, jnp.min(gap) + 1e-6)
+    return jax.random.categorical(key, jnp.where(near, 0.0, -jnp.inf))
 
 
 def where_batch(pred: jax.Array, a: jax.Array, b) -> jax.Array:
@@ -156,11 +178,13 @@ def path_len_of(cfg: EnvConfig) -> int:
     return cfg.episode_steps + cfg.traj_points * cfg.traj_stride + 2
 
 
-def random_path(key: jax.Array, cfg: EnvConfig, n: int, dt: float) -> tuple[jax.Array, jax.Array]:
+def random_path(key: jax.Array, cfg: EnvConfig, n: int, dt: float,
+                start_speed: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """A smooth random path (n, 2) starting at the origin heading +x, and its speeds (n,).
 
     Piecewise-constant speed and yaw-rate targets (segments ~mean_segment_s long, some of them
-    stops), each followed through a first-order lag so that speed and heading change smoothly.
+    stops), each followed through a first-order lag so that speed and heading change smoothly. The
+    path starts at its first target speed, or at `start_speed` (m/s) when given.
     """
     k_seg, k_speed, k_yaw, k_stop, k0 = jax.random.split(key, 5)
     change = jax.random.uniform(k_seg, (n,)) < dt / cfg.mean_segment_s
@@ -181,9 +205,10 @@ def random_path(key: jax.Array, cfg: EnvConfig, n: int, dt: float) -> tuple[jax.
         p = p + v * dt * jnp.array([jnp.cos(yaw), jnp.sin(yaw)])
         return (v, w, yaw, p), (p, v)
 
-    init = (speed_tgt[0], 0.0, 0.0, jnp.zeros(2))
+    v0 = speed_tgt[0] if start_speed is None else jnp.asarray(start_speed, speed_tgt.dtype)
+    init = (v0, 0.0, 0.0, jnp.zeros(2))
     _, (pts, speeds) = jax.lax.scan(body, init, (speed_tgt, yaw_tgt))
-    return jnp.concatenate([jnp.zeros((1, 2)), pts[:-1]]), jnp.concatenate([speed_tgt[:1], speeds[:-1]])
+    return jnp.concatenate([jnp.zeros((1, 2)), pts[:-1]]), jnp.concatenate([v0[None], speeds[:-1]])
 
 
 def advance_reference_clock(t_ref: jax.Array, path: jax.Array, root_xy: jax.Array, max_lead: float) -> jax.Array:
@@ -251,6 +276,9 @@ class PedestrianEnv:
         self._ref_qpos = jnp.asarray(library.qpos)
         self._ref_qvel = jnp.asarray(library.qvel)
         self._ref_frames = library.num_frames
+        self._ref_speed = jnp.linalg.norm(self._ref_qvel[:, :2], axis=-1)  # root speed of each frame
+        if config.path_start_speed not in ("random", "frame"):
+            raise ValueError(f"path_start_speed {config.path_start_speed!r}: expected 'random' or 'frame'")
         try:
             self._init_p = jnp.asarray(sampling_weights(library.clip_id, config.init_sampling), jnp.float32)
         except ValueError as e:
@@ -303,10 +331,15 @@ class PedestrianEnv:
     def _fallen(self, d: mjx.Data) -> jax.Array:
         return (d.xpos[3, 2] < self.cfg.fall_head_height) | (d.xpos[1, 2] < self.cfg.fall_pelvis_height)
 
-    def _init_pose(self, key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-        """qpos, qvel, is_fallen_start, library frame: a reference frame, perturbed, or dropped in a fallen pose."""
+    def _init_pose(self, key: jax.Array, path_speed: jax.Array | None = None
+                   ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        """qpos, qvel, is_fallen_start, library frame: a reference frame, perturbed, or dropped in a fallen pose.
+        With a given path's start speed and start_frame_match on, the frame is one of that speed."""
         k_frame, k_mode, k_rot, k_vel, k_joint = jax.random.split(key, 5)
-        if self.cfg.init_sampling == "frame":  # (the executor's native starts repeat this draw)
+        # (the executor's native starts repeat these draws)
+        if path_speed is not None and self.cfg.start_frame_match > 0:
+            i = start_frame_index(k_frame, self._ref_speed, path_speed, self.cfg.start_frame_match)
+        elif self.cfg.init_sampling == "frame":
             i = jax.random.randint(k_frame, (), 0, self._ref_frames)
         else:
             i = jax.random.choice(k_frame, self._ref_frames, p=self._init_p)
@@ -335,7 +368,8 @@ class PedestrianEnv:
     # -- API ---------------------------------------------------------------------------------------
     def reset(self, key: jax.Array, path: jax.Array | None = None) -> State:
         k_pose, k_path, k_next = jax.random.split(key, 3)
-        qpos, qvel, fallen, frame = self._init_pose(k_pose)
+        speed = None if path is None else start_speed(path, self.cfg.control_hz)
+        qpos, qvel, fallen, frame = self._init_pose(k_pose, speed)
         yaw = Fe.heading(qpos[3:7])
         if path is not None:
             # executor: start on the given path, facing along its first segment
@@ -349,7 +383,8 @@ class PedestrianEnv:
             qvel = start_velocity_scale(path, qvel, self.cfg) * qvel
             yaw = want
         else:
-            local, _ = random_path(k_path, self.cfg, self.path_len, self.dt)
+            v0 = jnp.linalg.norm(qvel[:2]) if self.cfg.path_start_speed == "frame" else None  # fallen: 0
+            local, _ = random_path(k_path, self.cfg, self.path_len, self.dt, v0)
             if self.path_pool is not None and self.cfg.plan_path_prob > 0:
                 k_use, k_pick = jax.random.split(jax.random.fold_in(k_path, 1))
                 planned = self.path_pool[jax.random.randint(k_pick, (), 0, self.path_pool.shape[0])]
@@ -417,4 +452,5 @@ def make_env(config: EnvConfig = EnvConfig(), library: MotionLibrary | None = No
 
 
 __all__ = ["EnvConfig", "State", "PedestrianEnv", "make_env", "PHYSICS_FIELDS", "physics_model", "random_path",
-           "path_len_of", "body_velocities", "advance_reference_clock", "select_data", "select_state", "where_batch"]
+           "path_len_of", "body_velocities", "advance_reference_clock", "start_speed", "start_frame_index",
+           "select_data", "select_state", "where_batch"]

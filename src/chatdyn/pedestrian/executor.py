@@ -57,6 +57,11 @@ REST_START_VEL_SCALE = 0.3
 # falls: 0.141 -> 0.124 m (1024 paths, seed 0), 0.133 -> 0.119 (768, seed 7); falls 14 -> 13 and 12 -> 14. A
 # higher cap fell more (1.2: 1.7 %, 1.3: 2.0 % on the 1024); slowing slow starts did nothing (session 18).
 START_VEL_SCALE = (1.0, 1.15)
+# m/s (EnvConfig.start_frame_match; 0 = off): draw the start frame by the path's start speed. Off: the shipped
+# policy falls about a second after a running start (with the run clip among INIT_CLIPS and 0.4, 45 of 256 held-out
+# paths fell, 6 without; pedestrian_runs.md, session 23). A policy trained with path_start_speed="frame" is meant
+# to run with it on and the run clip among INIT_CLIPS.
+START_FRAME_MATCH = 0.0
 # control steps over which a path's end velocity is measured (0.2 s) for its continuation (extend_path)
 END_VELOCITY_FRAMES = 6
 
@@ -188,7 +193,8 @@ def rollout_env_config(env_config: EnvConfig, n_frames: int, max_lead: float | N
     return dataclasses.replace(env_config, episode_steps=n_frames, fallen_init_prob=0.0, perturb_init_prob=0.0,
                                max_deviation=1e9, max_lead=MAX_LEAD if max_lead is None else max_lead,
                                init_sampling="frame", rest_start_vel_scale=REST_START_VEL_SCALE,
-                               start_vel_scale_min=START_VEL_SCALE[0], start_vel_scale_max=START_VEL_SCALE[1])
+                               start_vel_scale_min=START_VEL_SCALE[0], start_vel_scale_max=START_VEL_SCALE[1],
+                               start_frame_match=START_FRAME_MATCH)
 
 
 @lru_cache(maxsize=8)

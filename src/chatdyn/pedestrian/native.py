@@ -40,7 +40,7 @@ from chatdyn.errors import ChatDynError, PlanError
 from chatdyn.pedestrian import features as Fe
 from chatdyn.pedestrian import humanoid as H
 from chatdyn.pedestrian.env import (PHYSICS_FIELDS, EnvConfig, advance_reference_clock, body_velocities, physics_model,
-                                   start_velocity_scale)
+                                   start_frame_index, start_speed, start_velocity_scale)
 
 NATIVE_MIN_LS_ITERATIONS = 4  # see the module doc: fewer let C MuJoCo's contacts go softer than MJX's
 
@@ -108,15 +108,24 @@ def native_env(cfg: EnvConfig) -> NativeEnv:
 
 
 # -- start states ------------------------------------------------------------------------------------
+def _frame_key(key):
+    # the key path of env.reset -> _init_pose: split(key, 3)[0], then split(., 5)[0] picks the frame
+    return jax.random.split(jax.random.split(key, 3)[0], 5)[0]
+
+
 @lru_cache(maxsize=8)
 def _frame_index_fn(num_frames: int):
-    def one(key):
-        # the key path of env.reset -> _init_pose: split(key, 3)[0], then split(., 5)[0] picks the frame
-        k_pose = jax.random.split(key, 3)[0]
-        k_frame = jax.random.split(k_pose, 5)[0]
-        return jax.random.randint(k_frame, (), 0, num_frames)
+    return jax.jit(jax.vmap(lambda key: jax.random.randint(_frame_key(key), (), 0, num_frames)))
 
-    return jax.jit(jax.vmap(one))
+
+@lru_cache(maxsize=8)
+def _matched_frame_index_fn(margin: float, control_hz: float):
+    """env.reset's draw under EnvConfig.start_frame_match: (keys, library qvel, paths) -> frames, in jax as there."""
+    def one(key, ref_qvel, path):
+        frame_speed = jnp.linalg.norm(ref_qvel[:, :2], axis=-1)
+        return start_frame_index(_frame_key(key), frame_speed, start_speed(path, control_hz), margin)
+
+    return jax.jit(jax.vmap(one, in_axes=(0, None, 0)))
 
 
 def _heading_np(q: np.ndarray) -> float:
@@ -139,7 +148,11 @@ def start_states(env: NativeEnv, paths: np.ndarray, keys: jax.Array) -> tuple[np
     if env.cfg.fallen_init_prob > 0 or env.cfg.perturb_init_prob > 0 or env.cfg.init_sampling != "frame":
         raise ChatDynError("native pedestrian rollout: only executor starts (fallen/perturb_init_prob = 0, "
                            "init_sampling 'frame')")
-    idx = np.asarray(_frame_index_fn(env.ref_qpos.shape[0])(keys))
+    if env.cfg.start_frame_match > 0:
+        draw = _matched_frame_index_fn(float(env.cfg.start_frame_match), float(env.cfg.control_hz))
+        idx = np.asarray(draw(keys, env.ref_qvel, np.asarray(paths, np.float32)))
+    else:
+        idx = np.asarray(_frame_index_fn(env.ref_qpos.shape[0])(keys))
     qpos = env.ref_qpos[idx].astype(np.float64)
     qvel = env.ref_qvel[idx].astype(np.float64)
     qpos[:, :2] = 0.0
