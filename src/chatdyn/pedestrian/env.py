@@ -179,12 +179,12 @@ def path_len_of(cfg: EnvConfig) -> int:
 
 
 def random_path(key: jax.Array, cfg: EnvConfig, n: int, dt: float,
-                start_speed: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+                v_start: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """A smooth random path (n, 2) starting at the origin heading +x, and its speeds (n,).
 
     Piecewise-constant speed and yaw-rate targets (segments ~mean_segment_s long, some of them
     stops), each followed through a first-order lag so that speed and heading change smoothly. The
-    path starts at its first target speed, or at `start_speed` (m/s) when given.
+    path starts at its first target speed, or at `v_start` (m/s) when given.
     """
     k_seg, k_speed, k_yaw, k_stop, k0 = jax.random.split(key, 5)
     change = jax.random.uniform(k_seg, (n,)) < dt / cfg.mean_segment_s
@@ -205,7 +205,7 @@ def random_path(key: jax.Array, cfg: EnvConfig, n: int, dt: float,
         p = p + v * dt * jnp.array([jnp.cos(yaw), jnp.sin(yaw)])
         return (v, w, yaw, p), (p, v)
 
-    v0 = speed_tgt[0] if start_speed is None else jnp.asarray(start_speed, speed_tgt.dtype)
+    v0 = speed_tgt[0] if v_start is None else jnp.asarray(v_start, speed_tgt.dtype)
     init = (v0, 0.0, 0.0, jnp.zeros(2))
     _, (pts, speeds) = jax.lax.scan(body, init, (speed_tgt, yaw_tgt))
     return jnp.concatenate([jnp.zeros((1, 2)), pts[:-1]]), jnp.concatenate([v0[None], speeds[:-1]])
