@@ -356,10 +356,14 @@ def fmt(x, nd=3) -> str:
     return "—" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{nd}f}"
 
 
+def _bin_labels(bins, prefix: str = "") -> list[str]:
+    """Column labels of speed bins: "1-1.5 m/s", ">= 2.5 m/s" for the open one."""
+    return [prefix + (f"{lo:g}-{hi:g} m/s" if np.isfinite(hi) else f">= {lo:g} m/s") for lo, hi in zip(bins[:-1], bins[1:])]
+
+
 def _speed_bin_header(bins) -> list[str]:
     """Header and rule of a markdown table with one column per speed bin."""
-    return ["| Method | " + " | ".join(f"{lo:g}-{hi:g} m/s" if np.isfinite(hi) else f">= {lo:g} m/s"
-                                     for lo, hi in zip(bins[:-1], bins[1:])) + " |", "|---|" + "---|" * (len(bins) - 1)]
+    return ["| Method | " + " | ".join(_bin_labels(bins)) + " |", "|---|" + "---|" * (len(bins) - 1)]
 
 
 def markdown(result: dict) -> str:
@@ -425,8 +429,7 @@ def markdown(result: dict) -> str:
                       f"the first {b0['start_s']:g} s / after). Shares of the summed frame error: on fallen paths, and in "
                       f"the first {b0['start_s']:g} s of upright paths starting at >= {FAST_START:g} m/s:", "",
                   "| Method | fallen share | fast-start share | upright E_f after start | "
-                  + " | ".join(f"start {lo:g}-{hi:g} m/s" if np.isfinite(hi) else f"start >= {lo:g} m/s"
-                               for lo, hi in zip(START_BINS[:-1], START_BINS[1:])) + " |",
+                  + " | ".join(_bin_labels(START_BINS, "start ")) + " |",
                   "|---|---|---|---|" + "---|" * (len(START_BINS) - 1)]
         for name, b in budgets:
             lines.append(f"| {name} | {fmt(100 * b['fallen_share'], 1)} % | {fmt(100 * b['fast_start_share'], 1)} % | "

@@ -101,8 +101,8 @@ def test_random_path_can_start_at_a_given_speed():
     cfg = EnvConfig()
     dt = 1 / 30
     v0 = jnp.array([0.0, 1.2, 3.6])
-    pts, speeds = jax.jit(jax.vmap(lambda k, v: random_path(k, cfg, 90, dt, v)))(jax.random.split(jax.random.PRNGKey(1), 3),
-                                                                               v0)
+    keys = jax.random.split(jax.random.PRNGKey(1), 3)
+    pts, speeds = jax.jit(jax.vmap(lambda k, v: random_path(k, cfg, 90, dt, v)))(keys, v0)
     np.testing.assert_allclose(np.asarray(speeds)[:, 0], v0, atol=1e-6)
     first = np.linalg.norm(np.asarray(pts)[:, 1] - np.asarray(pts)[:, 0], axis=1) / dt
     assert np.abs(first - np.asarray(v0)).max() < cfg.max_speed * dt / 0.8 + 1e-5  # eased toward the first target

@@ -156,7 +156,8 @@ def test_pedestrian_eval_tiny(tiny_policy, tmp_path):
     assert planned["paths"] == 3 and planned["frames"] == 61 and 0 <= planned["fall_rate"] <= 1
     assert planned["E_f"] >= planned["E_path"] - 1e-9
     md = out.with_suffix(".md").read_text()
-    assert "| Method | E_f (m)" in md and "not trained" in md and "by their mean speed" in md and "Where E_f comes from" in md and "Planner's pedestrian paths: 3" in md
+    assert "| Method | E_f (m)" in md and "not trained" in md and "by their mean speed" in md
+    assert "Where E_f comes from" in md and "| start 1-2 m/s |" in md and "Planner's pedestrian paths: 3" in md
 
 
 def test_eval_metrics_on_known_inputs():
