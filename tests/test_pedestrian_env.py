@@ -155,7 +155,7 @@ def test_start_speed_ties_paths_to_start_frames():
     cfg = EnvConfig(episode_steps=20, traj_points=4, fallen_init_prob=0.25, perturb_init_prob=0.0, init_sampling="clip",
                     path_start_speed="frame")
     first, frame_v, fallen = {}, {}, None
-    for mode in ("frame", "random"):
+    for mode in ("frame", "random", "mixed"):
         env = PedestrianEnv(lib, dataclasses.replace(cfg, path_start_speed=mode))
         s = jax.jit(jax.vmap(env.reset))(keys)
         path = np.asarray(s.info["path"])
@@ -166,6 +166,11 @@ def test_start_speed_ties_paths_to_start_frames():
     assert np.abs(first["frame"] - frame_v["frame"]).max() < 4.0 / 24
     assert fallen.any() and (first["frame"][fallen] < 0.15).all() and (frame_v["frame"][~fallen] > 3.0).any()
     assert np.abs(first["random"] - frame_v["random"]).max() > 0.5  # the default draws them apart
+    # "mixed": each reset one or the other, with the same start frames (the coin has its own key)
+    np.testing.assert_array_equal(frame_v["mixed"], frame_v["frame"])
+    as_frame = np.isclose(first["mixed"], first["frame"], atol=1e-5)
+    assert as_frame.any() and (~as_frame).any()
+    np.testing.assert_allclose(first["mixed"][~as_frame], first["random"][~as_frame], atol=1e-5)
     with pytest.raises(ValueError, match="path_start_speed"):
         PedestrianEnv(lib, EnvConfig(path_start_speed="fast"))
     # executor, start_frame_match: the start frame by the path's start speed, the nearest frames if none is near

@@ -3,10 +3,14 @@
 #   RESUME=1 bash eval/results/pedestrian_gpu_run.sh 8   # continue from train/checkpoints/pedestrian (git-ignored:
 #                                                        # commit the checkpoint with git add -f so it travels)
 #   TRAIN_ARGS="--task-warmup 150" ...  # extra train_pedestrian.py options
+#   The speed-consistent lineage (session 24; its checkpoint is the one the tree holds), every option every call:
+#   RESUME=1 CKPT_SRC=train/checkpoints/pedestrian_startspeed TRAIN_ARGS="--disc-replay 16 --env max_deviation=3.0
+#     --set expert_sampling=mixed --env init_sampling=clip --env path_start_speed=mixed" EVAL=1 ... 6.3
 #   Hierarchical control (two stages; each stage's $OUT/ckpt goes to its own train/checkpoints/ folder). The skill
 #   lineage of session 14 trains in CG 3 physics from a standing-pose PD offset, line search 2 since session 21; continue
 #   it with all of these options every call (a resumed run's config is --config full plus this call's options, not the
 #   checkpoint's: a dropped option reverts to its default):
+#   (restore its checkpoint from git history first, see pedestrian_runs.md, session 24)
 #   RESUME=1 CKPT_SRC=train/checkpoints/pedestrian_skill_cg TRAIN_ARGS="--hierarchy skill --disc-replay 16 --env init_sampling=clip
 #     --set expert_sampling=mixed --env pd_offset=pose --env solver=cg --env solver_iterations=3 --env ls_iterations=2" ... 7
 #   then the high level over its export ($OUT/policy.msgpack of a skill call, copied to LOW), in the same physics:

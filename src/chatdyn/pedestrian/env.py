@@ -93,7 +93,9 @@ class EnvConfig:
     # Training: a random path's start speed. "random" = its first segment's target, drawn apart from the start
     # frame (a run frame may start a standing path, a walk frame a 3 m/s one); "frame" = the start frame's root
     # speed (fallen starts: at rest), from which the path eases to its first target like any change of speed,
-    # so a running start meets a path it can hold. The executor's paths are given (start_frame_match).
+    # so a running start meets a path it can hold; "mixed" = either, half of the resets each (the executor's
+    # walking starts meet fast paths, which "frame" alone never shows). The executor's paths are given
+    # (start_frame_match).
     path_start_speed: str = "random"
     # Executor only (0 = off, as in training): draw the start frame among the library frames whose root speed
     # is within this many m/s of the path's start speed (start_speed; the nearest frames if none is), not from
@@ -184,7 +186,7 @@ def random_path(key: jax.Array, cfg: EnvConfig, n: int, dt: float,
 
     Piecewise-constant speed and yaw-rate targets (segments ~mean_segment_s long, some of them
     stops), each followed through a first-order lag so that speed and heading change smoothly. The
-    path starts at its first target speed, or at `v_start` (m/s) when given.
+    path starts at its first target speed, or at `v_start` (m/s) when given (NaN: the first target too).
     """
     k_seg, k_speed, k_yaw, k_stop, k0 = jax.random.split(key, 5)
     change = jax.random.uniform(k_seg, (n,)) < dt / cfg.mean_segment_s
@@ -206,6 +208,7 @@ def random_path(key: jax.Array, cfg: EnvConfig, n: int, dt: float,
         return (v, w, yaw, p), (p, v)
 
     v0 = speed_tgt[0] if v_start is None else jnp.asarray(v_start, speed_tgt.dtype)
+    v0 = jnp.where(jnp.isnan(v0), speed_tgt[0], v0)
     init = (v0, 0.0, 0.0, jnp.zeros(2))
     _, (pts, speeds) = jax.lax.scan(body, init, (speed_tgt, yaw_tgt))
     return jnp.concatenate([jnp.zeros((1, 2)), pts[:-1]]), jnp.concatenate([v0[None], speeds[:-1]])
@@ -277,8 +280,8 @@ class PedestrianEnv:
         self._ref_qvel = jnp.asarray(library.qvel)
         self._ref_frames = library.num_frames
         self._ref_speed = jnp.linalg.norm(self._ref_qvel[:, :2], axis=-1)  # root speed of each frame
-        if config.path_start_speed not in ("random", "frame"):
-            raise ValueError(f"path_start_speed {config.path_start_speed!r}: expected 'random' or 'frame'")
+        if config.path_start_speed not in ("random", "frame", "mixed"):
+            raise ValueError(f"path_start_speed {config.path_start_speed!r}: expected 'random', 'frame' or 'mixed'")
         try:
             self._init_p = jnp.asarray(sampling_weights(library.clip_id, config.init_sampling), jnp.float32)
         except ValueError as e:
@@ -383,7 +386,11 @@ class PedestrianEnv:
             qvel = start_velocity_scale(path, qvel, self.cfg) * qvel
             yaw = want
         else:
-            v0 = jnp.linalg.norm(qvel[:2]) if self.cfg.path_start_speed == "frame" else None  # fallen: 0
+            v0 = None  # "random": the first segment's target
+            if self.cfg.path_start_speed != "random":
+                v0 = jnp.linalg.norm(qvel[:2])  # the start frame's speed (fallen: 0)
+            if self.cfg.path_start_speed == "mixed":  # its own key: the other draws stay those of "frame"/"random"
+                v0 = jnp.where(jax.random.uniform(jax.random.fold_in(k_path, 2)) < 0.5, v0, jnp.nan)
             local, _ = random_path(k_path, self.cfg, self.path_len, self.dt, v0)
             if self.path_pool is not None and self.cfg.plan_path_prob > 0:
                 k_use, k_pick = jax.random.split(jax.random.fold_in(k_path, 1))

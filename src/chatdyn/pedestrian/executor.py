@@ -59,8 +59,8 @@ REST_START_VEL_SCALE = 0.3
 START_VEL_SCALE = (1.0, 1.15)
 # m/s (EnvConfig.start_frame_match; 0 = off): draw the start frame by the path's start speed. Off: the shipped
 # policy falls about a second after a running start (with the run clip among INIT_CLIPS and 0.4, 45 of 256 held-out
-# paths fell, 6 without; pedestrian_runs.md, session 23). A policy trained with path_start_speed="frame" is meant
-# to run with it on and the run clip among INIT_CLIPS.
+# paths fell, 6 without; pedestrian_runs.md, session 23), and so does one fine-tuned with path_start_speed="frame"
+# (899 iterations: 107 of 1024 fell, 23 with walking starts; session 24).
 START_FRAME_MATCH = 0.0
 # control steps over which a path's end velocity is measured (0.2 s) for its continuation (extend_path)
 END_VELOCITY_FRAMES = 6
