@@ -155,3 +155,22 @@ def test_library_clips_are_grounded(walk):
     np.testing.assert_allclose(lib.body_pos[:, 0], lib.qpos[:, :3], atol=1e-6)  # bodies moved with the root
     ungrounded = build_library([walk], fps=30.0, grounded=False)
     np.testing.assert_allclose(ungrounded.qpos[: raw.num_frames], raw.qpos, atol=1e-6)
+
+
+def test_time_scaled_clips_fill_the_speeds_between_walk_and_run(walk):
+    fast = F.time_scaled(walk, 1.25)
+    assert fast.name == "humanoid_walk_x1.25" and fast.license == walk.license
+    assert abs(fast.duration - walk.duration / 1.25) < 1e-9
+    np.testing.assert_allclose(fast.root_lin_vel, 1.25 * walk.root_lin_vel, rtol=1e-6, atol=1e-9)  # same poses
+    np.testing.assert_allclose(fast.joint_pos, walk.joint_pos)
+    assert F.time_scaled(walk, 1.0) is walk
+    with pytest.raises(F.MotionError, match="time scale 3 outside"):
+        F.time_scaled(walk, 3.0)
+    lib = build_library([walk], fps=30.0, time_scales=(0.8, 1.25))
+    assert lib.names == ("humanoid_walk", "humanoid_walk_mirror", "humanoid_walk_x0.8", "humanoid_walk_x0.8_mirror",
+                         "humanoid_walk_x1.25", "humanoid_walk_x1.25_mirror")
+    speed = np.linalg.norm(lib.qvel[:, :2], axis=1)
+    mean = [speed[lib.clip_id == i].mean() for i in (0, 2, 4)]
+    np.testing.assert_allclose(mean[1:], [0.8 * mean[0], 1.25 * mean[0]], rtol=0.03)
+    # more frames when slower: 30 Hz resampling of a longer playback
+    assert lib.clip_len[2] > lib.clip_len[0] > lib.clip_len[4]

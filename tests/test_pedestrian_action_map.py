@@ -74,3 +74,6 @@ def test_both_backends_and_exported_configs_carry_the_map():
     # weight files written before the option existed have no such field: they were trained on "range"
     assert _env_config_from({"env": {"max_deviation": 3.0}}).pd_offset == "range"
     assert _env_config_from({"env": {"pd_offset": "pose"}}).pd_offset == "pose"
+    # JSON gives lists; the config is hashed (compiled rollouts are cached by it), so they come back as tuples
+    scaled = _env_config_from({"env": {"clip_time_scales": [0.8, 1.25]}})
+    assert scaled.clip_time_scales == (0.8, 1.25) and hash(scaled)

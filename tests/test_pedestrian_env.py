@@ -111,6 +111,23 @@ def test_random_path_can_start_at_a_given_speed():
     np.testing.assert_allclose(s_given, s_default, atol=1e-6)  # starting at the first target is the default
 
 
+def test_hold_start_speed_keeps_the_first_segment_at_the_given_speed():
+    cfg, dt = EnvConfig(), 1 / 30
+    keys = jax.random.split(jax.random.PRNGKey(3), 64)
+    v0 = jnp.full(64, 3.4)
+    run = jax.jit(jax.vmap(lambda k, v, h: random_path(k, cfg, 300, dt, v, h), in_axes=(0, 0, None)),
+                  static_argnums=2)
+    held, eased = np.asarray(run(keys, v0, True)[1]), np.asarray(run(keys, v0, False)[1])
+
+    def kept(s):  # frames until the speed first leaves 3.4 m/s: the first segment (mean_segment_s = 2 s) when held
+        return np.argmax(np.abs(s - 3.4) > 1e-4, axis=1)
+
+    assert np.median(kept(held)) > 30 and np.median(kept(eased)) < 3
+    assert (np.abs(held[:, -1] - 3.4) > 1e-3).any()  # later segments draw their own targets
+    # NaN: no speed given, held or not, the first target as without v_start
+    np.testing.assert_allclose(run(keys, jnp.full(64, jnp.nan), True)[1], run(keys, jnp.full(64, jnp.nan), False)[1])
+
+
 def test_heading_frame_features():
     q = jnp.array([np.cos(0.3), 0, 0, np.sin(0.3)])  # yaw 0.6
     assert abs(float(Fe.heading(q)) - 0.6) < 1e-6
@@ -171,6 +188,11 @@ def test_start_speed_ties_paths_to_start_frames():
     as_frame = np.isclose(first["mixed"], first["frame"], atol=1e-5)
     assert as_frame.any() and (~as_frame).any()
     np.testing.assert_allclose(first["mixed"][~as_frame], first["random"][~as_frame], atol=1e-5)
+    # hold_start_speed: the same starts, and the path keeps the frame's speed instead of easing away from it
+    held = jax.jit(jax.vmap(PedestrianEnv(lib, dataclasses.replace(cfg, hold_start_speed=True)).reset))(keys)
+    held_path = np.asarray(held.info["path"])
+    np.testing.assert_allclose(np.linalg.norm(held_path[:, 1] - held_path[:, 0], axis=1) * 30, frame_v["frame"],
+                               atol=1e-3)
     with pytest.raises(ValueError, match="path_start_speed"):
         PedestrianEnv(lib, EnvConfig(path_start_speed="fast"))
     # executor, start_frame_match: the start frame by the path's start speed, the nearest frames if none is near

@@ -19,6 +19,12 @@ def test_typed_and_nested_overrides():
     assert cfg.env.w_pos == untouched.env.w_pos and cfg.env.limits.max_steer == untouched.env.limits.max_steer
     assert untouched.env.termination_penalty == -200.0  # the original is frozen, not changed in place
     assert apply_overrides(FULL, ["env.max_deviation=3.0"]).env.max_deviation == 3.0
+    # tuples: comma-separated, typed as the current items (floats for an empty one); an empty value clears
+    ped = apply_overrides(FULL, ["env.clip_time_scales=0.8,1.25", "env.hold_start_speed=true"])
+    assert ped.env.clip_time_scales == (0.8, 1.25) and ped.env.hold_start_speed is True
+    assert apply_overrides(ped, ["env.clip_time_scales="]).env.clip_time_scales == ()
+    hidden = apply_overrides(td3.CONFIGS["full"], ["actor_hidden=256,128"]).actor_hidden
+    assert hidden == (256, 128) and all(type(h) is int for h in hidden)
 
 
 @pytest.mark.parametrize("item,message", [
@@ -27,7 +33,7 @@ def test_typed_and_nested_overrides():
     ("env.history=maybe", "is not a valid bool"),
     ("env=3", "is a nested config"),
     ("num_envs.x=3", "is not a nested config"),
-    ("actor_hidden=512", "only bool, int, float and str"),
+    ("actor_hidden=512,wide", "actor_hidden='512,wide' is not a valid tuple"),
     ("num_envs", "is not FIELD=VALUE"),
 ])
 def test_bad_overrides_name_what_is_wrong(item, message):

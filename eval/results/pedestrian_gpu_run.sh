@@ -5,7 +5,10 @@
 #   TRAIN_ARGS="--task-warmup 150" ...  # extra train_pedestrian.py options
 #   The speed-consistent lineage (session 24; its checkpoint is the one the tree holds), every option every call:
 #   RESUME=1 CKPT_SRC=train/checkpoints/pedestrian_startspeed TRAIN_ARGS="--disc-replay 16 --env max_deviation=3.0
-#     --set expert_sampling=mixed --env init_sampling=clip --env path_start_speed=mixed" EVAL=1 ... 6.3
+#     --set expert_sampling=mixed --env init_sampling=clip --env path_start_speed=mixed --env hold_start_speed=true
+#     --env clip_time_scales=0.8,1.25" EVAL=1 ... 6.3
+#   (session 25 added the last two: frame starts' paths hold their start speed for a first segment, and the training
+#   library also plays every clip at 0.8x and 1.25x, which fills 1.8-2.8 m/s; iterations 1-899 had neither)
 #   Hierarchical control (two stages; each stage's $OUT/ckpt goes to its own train/checkpoints/ folder). The skill
 #   lineage of session 14 trains in CG 3 physics from a standing-pose PD offset, line search 2 since session 21; continue
 #   it with all of these options every call (a resumed run's config is --config full plus this call's options, not the

@@ -97,10 +97,19 @@ class EnvConfig:
     # walking starts meet fast paths, which "frame" alone never shows). The executor's paths are given
     # (start_frame_match).
     path_start_speed: str = "random"
+    # Training, with path_start_speed "frame" (or mixed's "frame" half): the path's first segment holds the start
+    # frame's speed (its target, never a stop) instead of easing to a new draw, so a running start meets a path
+    # that runs on for ~mean_segment_s, as the executor's speed-matched starts do. Off, a run start's path
+    # slowed toward a mean 1.2 m/s target at once, and sustained runs from run starts were rare in training.
+    hold_start_speed: bool = False
     # Executor only (0 = off, as in training): draw the start frame among the library frames whose root speed
     # is within this many m/s of the path's start speed (start_speed; the nearest frames if none is), not from
     # all of them, so that a fast path starts from a run. Pairs with a policy trained with path_start_speed="frame".
     start_frame_match: float = 0.0
+    # Training library only (make_env without a library): each default clip is also played at these speeds
+    # (motion.format.time_scaled; e.g. 0.8,1.25), for the discriminator's windows and the starts. The shared
+    # clips have no motion between 1.8 and 2.8 m/s (walks <= 1.8, jog 2.8, runs 3.5), where paths go.
+    clip_time_scales: tuple[float, ...] = ()
 
 
 @jax.tree_util.register_dataclass
@@ -181,12 +190,13 @@ def path_len_of(cfg: EnvConfig) -> int:
 
 
 def random_path(key: jax.Array, cfg: EnvConfig, n: int, dt: float,
-                v_start: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+                v_start: jax.Array | None = None, hold_start: bool = False) -> tuple[jax.Array, jax.Array]:
     """A smooth random path (n, 2) starting at the origin heading +x, and its speeds (n,).
 
     Piecewise-constant speed and yaw-rate targets (segments ~mean_segment_s long, some of them
     stops), each followed through a first-order lag so that speed and heading change smoothly. The
-    path starts at its first target speed, or at `v_start` (m/s) when given (NaN: the first target too).
+    path starts at its first target speed, or at `v_start` (m/s) when given (NaN: the first target too);
+    `hold_start` makes a given v_start the first segment's target as well (not a stop).
     """
     k_seg, k_speed, k_yaw, k_stop, k0 = jax.random.split(key, 5)
     change = jax.random.uniform(k_seg, (n,)) < dt / cfg.mean_segment_s
@@ -208,6 +218,8 @@ def random_path(key: jax.Array, cfg: EnvConfig, n: int, dt: float,
         return (v, w, yaw, p), (p, v)
 
     v0 = speed_tgt[0] if v_start is None else jnp.asarray(v_start, speed_tgt.dtype)
+    if v_start is not None and hold_start:
+        speed_tgt = jnp.where((seg == seg[0]) & ~jnp.isnan(v0), v0, speed_tgt)
     v0 = jnp.where(jnp.isnan(v0), speed_tgt[0], v0)
     init = (v0, 0.0, 0.0, jnp.zeros(2))
     _, (pts, speeds) = jax.lax.scan(body, init, (speed_tgt, yaw_tgt))
@@ -391,7 +403,7 @@ class PedestrianEnv:
                 v0 = jnp.linalg.norm(qvel[:2])  # the start frame's speed (fallen: 0)
             if self.cfg.path_start_speed == "mixed":  # its own key: the other draws stay those of "frame"/"random"
                 v0 = jnp.where(jax.random.uniform(jax.random.fold_in(k_path, 2)) < 0.5, v0, jnp.nan)
-            local, _ = random_path(k_path, self.cfg, self.path_len, self.dt, v0)
+            local, _ = random_path(k_path, self.cfg, self.path_len, self.dt, v0, self.cfg.hold_start_speed)
             if self.path_pool is not None and self.cfg.plan_path_prob > 0:
                 k_use, k_pick = jax.random.split(jax.random.fold_in(k_path, 1))
                 planned = self.path_pool[jax.random.randint(k_pick, (), 0, self.path_pool.shape[0])]
@@ -454,7 +466,7 @@ def make_env(config: EnvConfig = EnvConfig(), library: MotionLibrary | None = No
     if library is None:
         from chatdyn.pedestrian.motion.library import load_default_library
 
-        library = load_default_library()
+        library = load_default_library(time_scales=config.clip_time_scales)
     return PedestrianEnv(library, config, path_pool=path_pool)
 
 

@@ -122,7 +122,9 @@ def hidden_sizes(mlp_params) -> tuple[int, ...]:
 
 def _env_config_from(cfg: dict) -> EnvConfig:
     env = cfg.get("env", cfg) if isinstance(cfg, dict) else {}
-    return EnvConfig(**{k: v for k, v in env.items() if k in EnvConfig.__dataclass_fields__})
+    # JSON lists back to tuples: the config is hashed (compiled rollouts are cached by it)
+    return EnvConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in env.items()
+                        if k in EnvConfig.__dataclass_fields__})
 
 
 def load_policy(path: str | Path) -> Policy:

@@ -1,7 +1,8 @@
 """`FIELD=VALUE` overrides of frozen config dataclasses, for the training scripts' command lines.
 
 FIELD may be dotted into nested configs (`env.max_deviation=3`, `env.limits.max_lat_accel=0`); VALUE
-is parsed as the type of the field's current value (bool, int, float, str). A wrong name or value
+is parsed as the type of the field's current value (bool, int, float, str; a tuple as comma-separated
+items of its current items' type, floats when empty). A wrong name or value
 raises ValueError naming it and the fields that exist.
 """
 
@@ -19,9 +20,12 @@ def _parse(name: str, raw: str, current):
             return _BOOLS[raw.lower()]
         if kind in (int, float, str):
             return kind(raw)
+        if kind is tuple:  # items typed as the current tuple's (float when it is empty)
+            item = type(current[0]) if current else float
+            return tuple(item(x) for x in raw.split(",") if x.strip())
     except (KeyError, ValueError):
         raise ValueError(f"{name}={raw!r} is not a valid {kind.__name__}") from None
-    raise ValueError(f"{name} is a {kind.__name__}: only bool, int, float and str fields can be set here")
+    raise ValueError(f"{name} is a {kind.__name__}: only bool, int, float, str and tuple fields can be set here")
 
 
 def _set(cfg, path: list[str], raw: str, full: str):

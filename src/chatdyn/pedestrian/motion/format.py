@@ -138,6 +138,18 @@ def resample(motion: Motion, fps: float = 30.0) -> Motion:
     return from_qpos(motion.name, fps, qpos, motion.source, motion.license)
 
 
+def time_scaled(motion: Motion, factor: float) -> Motion:
+    """The clip played `factor` times as fast (root speed and cadence times factor, stride kept), velocities
+    differenced anew; a training augmentation that fills the speeds between a library's walks and runs."""
+    factor = float(factor)
+    if not 0.5 <= factor <= 2.0:
+        raise MotionError(f"{motion.source or motion.name}: time scale {factor:g} outside [0.5, 2] "
+                          "(a clip played that far off its speed is no longer human-like)")
+    if factor == 1.0:
+        return motion
+    return from_qpos(f"{motion.name}_x{factor:g}", motion.fps * factor, motion.qpos, motion.source, motion.license)
+
+
 def mirror(motion: Motion) -> Motion:
     """Reflect through the x-z plane (y -> -y), swapping left and right."""
     root_pos = motion.root_pos * np.array([1.0, -1.0, 1.0])

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from chatdyn.pedestrian.motion.format import Motion, MotionError, mirror, resample
+from chatdyn.pedestrian.motion.format import Motion, MotionError, mirror, resample, time_scaled
 
 # Permissive clips of walking, running, turning, stopping and getting up (SOURCES.md B2/B3).
 DEFAULT_CLIPS = (
@@ -101,12 +101,17 @@ def ground(motion: Motion, percentile: float = 10.0) -> Motion:
 
 
 def build_library(motions: list[Motion], fps: float = 30.0, add_mirrors: bool = True,
-                  allow_noncommercial: bool = False, grounded: bool = True) -> MotionLibrary:
-    clips = []
+                  allow_noncommercial: bool = False, grounded: bool = True,
+                  time_scales: tuple[float, ...] = ()) -> MotionLibrary:
+    """The clips resampled to `fps` and grounded, each followed by its mirror; with `time_scales`, each clip also
+    played at those speeds (format.time_scaled), as clips of their own (with mirrors) after it."""
     for m in motions:
         if "NC" in m.license and not allow_noncommercial:
             raise MotionError(f"{m.source or m.name}: licence {m.license!r} is non-commercial; "
                               "pass allow_noncommercial=True only for research runs, never for shipped weights")
+    played = [time_scaled(m, s) for m in motions for s in (1.0, *time_scales)]
+    clips = []
+    for m in played:
         m = resample(m, fps)
         if grounded:
             m = ground(m)
@@ -130,7 +135,7 @@ def build_library(motions: list[Motion], fps: float = 30.0, add_mirrors: bool = 
 
 
 def load_default_library(data_dir: Path | None = None, fps: float = 30.0, clips=DEFAULT_CLIPS,
-                         add_mirrors: bool = True) -> MotionLibrary:
+                         add_mirrors: bool = True, time_scales: tuple[float, ...] = ()) -> MotionLibrary:
     import os
 
     from chatdyn.pedestrian.motion.loaders import load_motion_file
@@ -142,4 +147,5 @@ def load_default_library(data_dir: Path | None = None, fps: float = 30.0, clips=
 
         data_dir = shared_data_dir()
     root = Path(data_dir)
-    return build_library([load_motion_file(root / c) for c in clips], fps=fps, add_mirrors=add_mirrors)
+    return build_library([load_motion_file(root / c) for c in clips], fps=fps, add_mirrors=add_mirrors,
+                         time_scales=tuple(time_scales))
