@@ -127,7 +127,7 @@ def test_encoder_objective_rewards_revealed_latents_and_learns():
 
 @pytest.mark.slow
 @needs_data
-def test_skill_then_high_level_train_export_and_execute(tmp_path):
+def test_skill_then_high_level_train_export_and_execute(tmp_path, capsys):
     """Both stages through train_pedestrian.py (tiny), then the executor runs the high-level export."""
     import importlib.util
     from pathlib import Path
@@ -150,6 +150,12 @@ def test_skill_then_high_level_train_export_and_execute(tmp_path):
     with pytest.raises(SystemExit):  # a high level with another action meaning than its low level's
         tp.main(["--config", "tiny", "--hierarchy", "high", "--low-level", str(low_file), "--latent-dim", "4",
                  "--env", "pd_offset=pose", "--ckpt", str(tmp_path / "ck_bad"), "--iterations", "1"])
+    assert latent.load_low_level(low_file).disc_loss == "lsgan"
+    capsys.readouterr()
+    with pytest.raises(SystemExit):  # its frozen critic scores with its own loss's reward
+        tp.main(["--config", "tiny", "--hierarchy", "high", "--low-level", str(low_file), "--latent-dim", "4",
+                 "--set", "disc_loss=logistic", "--ckpt", str(tmp_path / "ck_bad"), "--iterations", "1"])
+    assert "trained with disc_loss 'lsgan'" in capsys.readouterr().err
     assert tp.main(["--config", "tiny", "--hierarchy", "high", "--low-level", str(low_file), "--latent-dim", "4",
                     "--ckpt", str(tmp_path / "ck_high"), "--iterations", "1", "--export", str(high_file)]) == 0
     # the high level is scored by the skill stage's discriminator and leaves it untouched

@@ -6,13 +6,15 @@ import jax
 import numpy as np
 import pytest
 
+from chatdyn.errors import ChatDynError
 from chatdyn.map import data_dir
 from chatdyn.pedestrian import amp
 
 pytestmark = pytest.mark.skipif(not (data_dir() / "motions").exists(), reason="shared motion data not present")
 
 
-def test_disc_loss_prefers_expert():
+@pytest.mark.parametrize("kind", amp.DISC_LOSSES)
+def test_disc_loss_prefers_expert(kind):
     import jax.numpy as jnp
     import optax
 
@@ -23,11 +25,33 @@ def test_disc_loss_prefers_expert():
     opt = optax.adam(1e-2)
     st = opt.init(params)
     for _ in range(100):
-        (loss, m), g = jax.value_and_grad(lambda p: amp.disc_loss(disc, p, expert, policy), has_aux=True)(params)
+        (loss, m), g = jax.value_and_grad(lambda p: amp.disc_loss(disc, p, expert, policy, kind=kind),
+                                          has_aux=True)(params)
         up, st = opt.update(g, st)
         params = optax.apply_updates(params, up)
-    assert np.isfinite(float(loss))
-    assert float(amp.style_reward(disc, params, expert).mean()) > float(amp.style_reward(disc, params, policy).mean())
+    assert np.isfinite(float(loss)) and float(m["d_expert"]) > 0 > float(m["d_policy"])
+    assert float(amp.style_reward(disc, params, expert, kind).mean()) > float(
+        amp.style_reward(disc, params, policy, kind).mean())
+
+
+def test_logistic_style_reward_still_points_the_way_where_lsgan_is_flat():
+    import jax.numpy as jnp
+
+    # a one-layer "discriminator" whose logit is the input itself: D(x) = x
+    class Identity:
+        def apply(self, params, x):
+            return x
+
+    d = jnp.array([[-3.0], [-1.5], [0.0], [2.0], [40.0]])
+    slope = {k: np.asarray(jax.vmap(jax.grad(lambda x: amp.style_reward(Identity(), None, x[None], k)[0]))(d))[:, 0]
+             for k in amp.DISC_LOSSES}
+    assert (slope["lsgan"][:2] == 0).all()  # D <= -1: no style signal at all
+    assert (slope["logistic"][:4] > 0).all()  # softplus: rising wherever it is below its cap
+    r = np.asarray(amp.style_reward(Identity(), None, d, "logistic"))
+    np.testing.assert_allclose(r[:4], np.log1p(np.exp(np.asarray(d[:4, 0]))), rtol=1e-5)
+    assert r[4] == pytest.approx(-np.log(1e-4))  # IsaacGymEnvs' cap
+    with pytest.raises(ChatDynError, match="disc_loss 'wasserstein'"):
+        amp.style_reward(Identity(), None, d, "wasserstein")
 
 
 class _PoisonedEnv:
@@ -200,7 +224,6 @@ def test_start_windows_take_the_clip_history_of_reference_starts():
 def test_expert_sampling_clip_gives_every_clip_the_same_share():
     from types import SimpleNamespace
 
-    from chatdyn.errors import ChatDynError
     from chatdyn.pedestrian import ppo
 
     lib = SimpleNamespace(clip_id=np.array([0] * 8 + [1] * 2 + [2] * 4))  # a long clip, a short one, a middle one

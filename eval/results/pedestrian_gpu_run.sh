@@ -20,7 +20,8 @@
 #   TRAIN_ARGS="--hierarchy high --low-level LOW --env pd_offset=pose --env solver=cg --env solver_iterations=3
 #     --env ls_iterations=2" EVAL=1 ... 8
 #   Baselines: TRAIN_ARGS="--no-amp" (PPO without AMP); no TRAIN_ARGS = plain AMP with direct PD targets.
-#   Against discriminator dominance: add "--disc-replay 16" (AMP replay of past policy windows).
+#   Against discriminator dominance: add "--disc-replay 16" (AMP replay of past policy windows), and (session 25, not
+#   trained yet) "--set disc_loss=logistic": BCE and a softplus style reward that is not flat where D is sure.
 #   Expert windows drawn per clip instead of per frame (runs as likely as the long walks): "--set expert_sampling=clip";
 #   reference-state starts the same way: "--env init_sampling=clip". "mixed" (either option) draws half of each.
 #   PD action space centred on a standing pose instead of the joint ranges' middles (new runs; session 10's lineage,

@@ -1,8 +1,13 @@
-"""AMP discriminator: least-squares GAN on short windows of body features, with a gradient penalty.
+"""AMP discriminator on short windows of body features, with a gradient penalty on expert windows.
 
 D sees `window` consecutive frames of `features.amp_features`, normalised with fixed statistics of
-the reference clips. Expert windows score +1, policy windows -1; the style reward is
-max(0, 1 - 0.25 (D - 1)^2), as in AMP (Peng et al. 2021).
+the reference clips. Two losses (TrainConfig.disc_loss):
+* "lsgan" (AMP, Peng et al. 2021): expert windows score +1, policy windows -1; the style reward is
+  max(0, 1 - 0.25 (D - 1)^2). It is flat (0) wherever D <= -1: windows the discriminator is sure of
+  tell the policy nothing.
+* "logistic" (the AMP implementations of IsaacGymEnvs, ASE and PACER): binary cross-entropy on the
+  logit; the style reward is -log(1 - sigmoid(D)) = softplus(D), capped at -log(1e-4), whose slope
+  sigmoid(D) stays positive however sure D is.
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from chatdyn.errors import ChatDynError
 from chatdyn.pedestrian import features as Fe
 from chatdyn.pedestrian.motion.library import MotionLibrary
 from chatdyn.rl.networks import make_mlp
@@ -34,8 +40,20 @@ def windows(feats: jnp.ndarray, starts: jnp.ndarray, window: int) -> jnp.ndarray
     return feats[idx].reshape(starts.shape[0], -1)
 
 
-def style_reward(disc, params, x: jnp.ndarray) -> jnp.ndarray:
+DISC_LOSSES = ("lsgan", "logistic")
+LOGISTIC_REWARD_CAP = float(-np.log(1e-4))  # IsaacGymEnvs' floor on 1 - D
+
+
+def check_disc_loss(kind: str) -> None:
+    if kind not in DISC_LOSSES:
+        raise ChatDynError(f"disc_loss {kind!r}: expected one of {', '.join(DISC_LOSSES)}")
+
+
+def style_reward(disc, params, x: jnp.ndarray, kind: str = "lsgan") -> jnp.ndarray:
+    check_disc_loss(kind)
     d = disc.apply(params, x)[..., 0]
+    if kind == "logistic":
+        return jnp.minimum(jax.nn.softplus(d), LOGISTIC_REWARD_CAP)
     return jnp.maximum(0.0, 1.0 - 0.25 * (d - 1.0) ** 2)
 
 
@@ -48,14 +66,19 @@ WEIGHT_DECAY = 1e-4
 
 def disc_loss(disc, params, expert: jnp.ndarray, policy: jnp.ndarray, grad_penalty: float = 5.0,
               logit_reg: float = LOGIT_REG, policy_weight: jnp.ndarray | None = None,
-              weight_decay: float = WEIGHT_DECAY) -> tuple[jnp.ndarray, dict]:
-    """LSGAN loss + gradient penalty on expert windows + logit and weight regularisation;
-    `policy_weight` (0/1) drops masked samples."""
+              weight_decay: float = WEIGHT_DECAY, kind: str = "lsgan") -> tuple[jnp.ndarray, dict]:
+    """LSGAN or logistic loss (`kind`, see the module doc) + gradient penalty on expert windows + logit
+    and weight regularisation; `policy_weight` (0/1) drops masked samples."""
+    check_disc_loss(kind)
     d_exp = disc.apply(params, expert)[..., 0]
     d_pol = disc.apply(params, policy)[..., 0]
     w = jnp.ones_like(d_pol) if policy_weight is None else policy_weight
-    pol_term = jnp.sum(w * (d_pol + 1.0) ** 2) / jnp.maximum(jnp.sum(w), 1.0)
-    ls = 0.5 * (jnp.mean((d_exp - 1.0) ** 2) + pol_term)
+    if kind == "logistic":  # -log sigmoid(D) on expert windows, -log(1 - sigmoid(D)) on policy ones
+        exp_term, pol_each = jnp.mean(jax.nn.softplus(-d_exp)), jax.nn.softplus(d_pol)
+    else:
+        exp_term, pol_each = jnp.mean((d_exp - 1.0) ** 2), (d_pol + 1.0) ** 2
+    pol_term = jnp.sum(w * pol_each) / jnp.maximum(jnp.sum(w), 1.0)
+    ls = 0.5 * (exp_term + pol_term)
     grad = jax.vmap(jax.grad(lambda x: disc.apply(params, x[None])[0, 0]))(expert)
     gp = jnp.mean(jnp.sum(grad**2, axis=-1))
     # keep the last layer small so the least-squares targets do not saturate the reward

@@ -66,6 +66,7 @@ class LowLevel:
     action_size: int
     disc: Any = None  # the skill stage's discriminator + encoder params (the high level's style critic)
     env: dict | None = None  # the skill run's EnvConfig fields (None: a file that does not record them)
+    disc_loss: str = "lsgan"  # the loss `disc` was trained with (TrainConfig.disc_loss): its style reward's form
 
     def net(self):
         return make_mlp(self.hidden, self.action_size, act="relu", out_scale=0.01)
@@ -166,7 +167,8 @@ def load_low_level(path: str | Path) -> LowLevel:
     cfg = meta.get("config") or {}
     if cfg.get("hierarchy") != "skill" or "policy" not in raw or "obs_stats" not in raw:
         raise ChatDynError(f"{path}: not a low-level skill controller (train one with --hierarchy skill)")
-    return dataclasses.replace(low_level_from(raw, cfg.get("latent_dim"), str(path)), env=cfg.get("env"))
+    return dataclasses.replace(low_level_from(raw, cfg.get("latent_dim"), str(path)), env=cfg.get("env"),
+                               disc_loss=cfg.get("disc_loss", "lsgan"))
 
 
 def low_level_from(raw: dict, latent_dim: int | None, where: str) -> LowLevel:

@@ -71,6 +71,9 @@ class TrainConfig:
     disc_hidden: tuple[int, ...] = (512, 256)
     amp_window: int = 2
     disc_grad_penalty: float = 5.0
+    # "lsgan" (AMP's, every run so far) or "logistic" (IsaacGymEnvs/ASE/PACER's); see amp.py. The LSGAN
+    # style reward is 0 and flat wherever D(policy) <= -1, where the runs sat (style reward ~0.1).
+    disc_loss: str = "lsgan"
     w_task: float = 0.5
     # style first: the task weight ramps 0 -> w_task over this many iterations from iteration 0
     # (0 = off). Run 2 (1582 iterations) let the task reward shape the gait while the discriminator
@@ -403,6 +406,7 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
     """The Trainer; `devices` (a count, a device list or a Mesh; None = all visible) run it data
     parallel: num_envs must be a multiple of their number."""
     cfg = config
+    amp.check_disc_loss(cfg.disc_loss)  # before the env is built: a wrong word fails at once
     mesh = par.make_mesh(devices)
     D = par.size(mesh)
     B_all, T, W = cfg.num_envs, cfg.rollout_len, cfg.amp_window
@@ -444,6 +448,10 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
                 a.shape != b.shape for a, b in zip(jax.tree.leaves(probe), jax.tree.leaves(low_disc))):
             raise ChatDynError(f"{cfg.low_level}: its discriminator does not have this config's layout "
                                f"(disc_hidden {cfg.disc_hidden}, latent_dim {cfg.latent_dim}, amp_window {cfg.amp_window})")
+        low_loss = env.low.disc_loss
+        if low_loss != cfg.disc_loss:
+            raise ChatDynError(f"{cfg.low_level}: its discriminator was trained with disc_loss {low_loss!r}, "
+                               f"this config scores with {cfg.disc_loss!r} (set --set disc_loss={low_loss})")
 
     def init(key):
         learner = init_learner(cfg, key, env.obs_size, env.action_size, W * F)
@@ -549,7 +557,8 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
     def local_update(learner, traj, k_upd, replay=None):
         """One device: its rollout shard (T, num_envs / D) through GAE and the minibatch epochs."""
         k_upd = par.device_key(k_upd)
-        r_style = amp.style_reward(disc_net, learner.disc, traj["amp"]) if cfg.use_amp else jnp.zeros_like(traj["r_task"])
+        r_style = (amp.style_reward(disc_net, learner.disc, traj["amp"], cfg.disc_loss) if cfg.use_amp
+                   else jnp.zeros_like(traj["r_task"]))
         r_style = r_style * traj["valid"]
         w_task, w_amp = reward_weights(cfg, learner.iteration)
         reward = w_task * traj["r_task"] + (w_amp * r_style if cfg.use_amp else 0.0)
@@ -590,7 +599,8 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
                         pol, pol_w = jnp.where(use[:, None], old, pol), jnp.where(use, 1.0, pol_w)
 
                     def d_loss(dp):
-                        loss, m = amp.disc_loss(disc_net, dp, e_win, pol, cfg.disc_grad_penalty, policy_weight=pol_w)
+                        loss, m = amp.disc_loss(disc_net, dp, e_win, pol, cfg.disc_grad_penalty, policy_weight=pol_w,
+                                                kind=cfg.disc_loss)
                         if skill:
                             el = amp.encoder_loss(disc_net, dp, batch["amp"], batch["z"], batch["valid"])
                             loss, m = loss + el, dict(m, enc_loss=el)
