@@ -283,3 +283,21 @@ def test_extend_path_walks_on_at_the_end_velocity_and_holds_a_stop():
     assert extend_path(walking, 31) is walking and extend_path(walking, 10) is walking  # long enough: untouched
     two = np.array([[0.0, 0.0], [0.0, 0.1]], np.float32)  # shorter than the velocity window: its one step
     np.testing.assert_allclose(extend_path(two, 4)[2:], [[0.0, 0.2], [0.0, 0.3]], atol=1e-6)
+
+
+def test_disc_probe_arm_mask_covers_exactly_the_arms_features():
+    import pedestrian_disc_probe as probe
+
+    from chatdyn.pedestrian import features as Fe
+    from chatdyn.pedestrian import humanoid as H
+    from chatdyn.pedestrian.motion.format import forward_kinematics
+
+    mask = probe.arm_feature_mask()
+    assert mask.shape == (Fe.AMP_FEATURE_SIZE,) and mask.sum() == 8 + 6  # 4 hinges per arm, 2 hands' positions
+    qpos = np.zeros((2, 35))
+    qpos[:, 2], qpos[:, 3] = 0.95, 1.0
+    qpos[1, 7 + H.JOINT_NAMES.index("left_elbow")] = -0.8  # bend one elbow: only arm features move
+    xpos, _ = forward_kinematics(qpos)
+    f = np.stack([np.asarray(Fe.amp_features(q, np.zeros(34), x)) for q, x in zip(qpos, xpos)])
+    moved = np.abs(f[1] - f[0]) > 1e-6
+    assert moved.any() and not (moved & ~mask).any()
