@@ -8,8 +8,10 @@ library's windows (the trainer's "mixed" expert sampling) against windows of the
 (C MuJoCo, held-out paths of the eval set, frames before a fall). Then, on the policy's windows: D, the style reward,
 the share of windows whose reward has no gradient at all, and how well the reward's gradient points from each window
 toward the clips' mean (cosine, over all features and over the arms' alone: shoulder and elbow angles and the hands'
-positions, where session 10 found the discriminator's main cue). This is a fixed-policy probe: it shows what signal
-each loss leaves the policy at the point where training sat, not how a run with it will go.
+positions, where session 10 found the discriminator's main cue), and the style reward by the window's root speed.
+`--time-scales 0.8,1.25` gives the expert side the training library with those playback speeds added
+(EnvConfig.clip_time_scales). This is a fixed-policy probe: it shows what signal each loss leaves the policy at the
+point where training sat, not how a run with it will go.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from chatdyn.pedestrian import humanoid as H  # noqa: E402
 from chatdyn.pedestrian.ppo import FULL, expert_window_weights  # noqa: E402
 
 ARM_JOINTS = [n for n in H.JOINT_NAMES if "shoulder" in n or "elbow" in n]
+SPEED_BINS = (0.0, 1.0, 1.5, 2.0, 2.5, np.inf)  # m/s, a window's mean root speed
 
 
 def arm_feature_mask() -> np.ndarray:
@@ -88,10 +91,16 @@ def fit(kind: str, expert: jnp.ndarray, expert_p: jnp.ndarray, policy: jnp.ndarr
     return disc, carry[0]
 
 
-def signal(kind: str, disc, params, expert: np.ndarray, policy: jnp.ndarray, arms: np.ndarray) -> dict:
-    """D and the style reward on the policy's windows, and what the reward's gradient says there."""
+def signal(kind: str, disc, params, expert: np.ndarray, policy: jnp.ndarray, arms: np.ndarray,
+           speed: np.ndarray) -> dict:
+    """D and the style reward on the policy's windows (by their root speed), and what the reward's gradient says."""
     reward = lambda x: amp.style_reward(disc, params, x[None], kind)[0]  # noqa: E731
     g = np.asarray(jax.jit(jax.vmap(jax.grad(reward)))(policy))
+    r = np.asarray(jax.jit(jax.vmap(reward))(policy))
+    bins = np.digitize(speed, SPEED_BINS[1:-1])
+    by_speed = {f"{lo:g}-{hi:g}": {"windows": int((bins == i).sum()),
+                                   "style_reward": float(r[bins == i].mean()) if (bins == i).any() else None}
+                for i, (lo, hi) in enumerate(zip(SPEED_BINS[:-1], SPEED_BINS[1:]))}
     toward = np.asarray(expert.mean(0))[None] - np.asarray(policy)  # from each window to the clips' mean
 
     def cos(a, b):
@@ -102,7 +111,7 @@ def signal(kind: str, disc, params, expert: np.ndarray, policy: jnp.ndarray, arm
     d_pol = np.asarray(disc.apply(params, policy)[..., 0])
     d_exp = np.asarray(disc.apply(params, jnp.asarray(expert[:: max(1, len(expert) // 4096)]))[..., 0])
     return {"D_expert": float(d_exp.mean()), "D_policy": float(d_pol.mean()),
-            "style_reward_policy": float(np.asarray(jax.vmap(reward)(policy)).mean()),
+            "style_reward_policy": float(r.mean()), "style_reward_by_speed": by_speed,
             "share_no_gradient": float(np.mean(np.linalg.norm(g, axis=1) <= 1e-12)),
             "cos_toward_clips": cos(g, toward), "cos_toward_clips_arms": cos(g[:, arms], toward[:, arms]),
             "gradient_norm_mean": float(np.linalg.norm(g, axis=1).mean())}
@@ -116,30 +125,36 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=512)
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--time-scales", default="", help="expert library playback speeds to add, e.g. 0.8,1.25")
     ap.add_argument("--out", type=Path, default=Path("eval/results/pedestrian_disc_probe.json"))
     args = ap.parse_args(argv)
     from chatdyn.pedestrian.motion.library import load_default_library
 
     t0 = time.time()
     W = FULL.amp_window
-    lib = load_default_library()
+    scales = tuple(float(x) for x in args.time_scales.split(",") if x.strip())
+    lib = load_default_library(time_scales=scales)
+    # the trainer normalises with the statistics of its own (here possibly time-scaled) library
     feats = amp.expert_features(lib)
     mean, std = feats.mean(0), feats.std(0) + 1e-3  # the trainer's normalisation
     starts = lib.window_starts(W)
     expert = np.stack([((feats[starts + i] - mean) / std) for i in range(W)], axis=1).reshape(len(starts), -1)
     expert_p = expert_window_weights(lib, starts, "mixed")
-    pol = (policy_windows(args.weights, args.paths, W).reshape(-1, W, Fe.AMP_FEATURE_SIZE) - mean) / std
+    raw = policy_windows(args.weights, args.paths, W).reshape(-1, W, Fe.AMP_FEATURE_SIZE)
+    speed = np.linalg.norm(raw[:, :, 7:9], axis=-1).mean(1)  # features 7-9: root velocity in the heading frame
+    pol = (raw - mean) / std
     pol = jnp.asarray(pol.reshape(pol.shape[0], -1), jnp.float32)
     arms = np.tile(arm_feature_mask(), W)
     print(f"{len(expert)} expert windows, {pol.shape[0]} policy windows ({time.time() - t0:.0f} s)", flush=True)
     result = {"command": "python eval/pedestrian_disc_probe.py " + " ".join(argv or sys.argv[1:]),
-              "weights": str(args.weights), "policy_windows": int(pol.shape[0]), "steps": args.steps,
+              "weights": str(args.weights), "time_scales": list(scales), "expert_windows": int(len(expert)),
+              "policy_windows": int(pol.shape[0]), "steps": args.steps,
               "batch": args.batch, "lr": args.lr, "disc_hidden": list(FULL.disc_hidden), "losses": {}}
     for kind in amp.DISC_LOSSES:
         t = time.time()
         disc, params = fit(kind, jnp.asarray(expert, jnp.float32), jnp.asarray(expert_p, jnp.float32), pol,
                            args.steps, args.batch, args.lr, args.seed)
-        result["losses"][kind] = signal(kind, disc, params, expert, pol, arms)
+        result["losses"][kind] = signal(kind, disc, params, expert, pol, arms, speed)
         print(kind, f"{time.time() - t:.0f} s", json.dumps(result["losses"][kind]), flush=True)
     result["wall_s"] = round(time.time() - t0, 1)
     args.out.parent.mkdir(parents=True, exist_ok=True)
