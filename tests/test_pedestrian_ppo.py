@@ -175,7 +175,7 @@ def test_disc_replay_ring_fills_one_slot_per_iteration():
 
     from chatdyn.pedestrian import ppo
 
-    cfg = dataclasses.replace(ppo.TINY, disc_replay=2, amp_window=3)
+    cfg = dataclasses.replace(ppo.TINY, disc_replay=2, amp_window=3, disc_loss="logistic")  # the other loss's path
     trainer = ppo.make_train(cfg)
     learner = trainer.place(trainer.init(jax.random.PRNGKey(0)))
     env_state, hist = trainer.init_envs(jax.random.PRNGKey(1))
@@ -201,6 +201,8 @@ def test_disc_replay_ring_fills_one_slot_per_iteration():
     assert int(learner.iteration) == 2 and float(jnp.isfinite(m["disc_loss"]))
     with pytest.raises(Exception, match="disc_replay"):
         ppo.make_train(dataclasses.replace(ppo.TINY, disc_replay=-1))
+    with pytest.raises(ChatDynError, match="disc_loss 'wgan'"):  # before any env is built
+        ppo.make_train(dataclasses.replace(ppo.TINY, disc_loss="wgan"), env=object())
 
 
 def test_start_windows_take_the_clip_history_of_reference_starts():
