@@ -364,3 +364,37 @@ def test_bench_variants_build_the_physics_they_name():
     assert (model.opt.solver, model.opt.iterations, model.npair) == (base.opt.solver, base.opt.iterations, base.npair)
     with pytest.raises(SystemExit, match="unknown variant 'fast'"):
         B.check_variant("fast")
+
+
+def test_observation_mirror_is_the_observation_of_the_mirrored_clip(compiled_env):
+    env, lib, _ = compiled_env
+    assert lib.names[1] == lib.names[0] + "_mirror"
+    k = np.array([5, 40])  # frames of the walk, and the same frames of its mirror clip
+    idx = np.concatenate([k, lib.clip_start[1] + k])
+    qpos, qvel = jnp.asarray(lib.qpos[idx]), jnp.asarray(lib.qvel[idx])
+    # a path ahead of each frame, in the world; the mirror's is reflected (y -> -y) like its clip
+    path = np.zeros((4, env.path_len, 2), np.float32)
+    steps = np.arange(env.path_len)[:, None] * np.array([0.04, 0.015], np.float32)
+    for i in range(2):
+        path[i] = np.asarray(lib.qpos[idx[i], :2]) + steps + 0.2 * np.sin(steps)
+        path[i + 2] = path[i] * np.array([1.0, -1.0], np.float32)
+    task = jnp.zeros((4, env.cfg.task_slots)).at[:, 3].set(0.7)
+    mask = jnp.zeros((4, env.cfg.task_kinds)).at[:, 1].set(1.0)
+
+    @jax.jit
+    @jax.vmap
+    def observe(q, v, p, tk, tm):
+        d = mjx.forward(env.model, env._data0.replace(qpos=q, qvel=v))
+        return env._observe(d, p, jnp.zeros((), jnp.int32), tk, tm)
+
+    obs = np.asarray(observe(qpos, qvel, jnp.asarray(path), task, mask))
+    index, sign = Fe.observation_mirror(env.cfg.traj_points, env.cfg.task_slots + env.cfg.task_kinds)
+    assert obs.shape[1] == env.obs_size == len(index)
+    np.testing.assert_allclose(obs[:2][:, index] * sign, obs[2:], atol=2e-4)
+    assert np.abs(obs[:2] - obs[2:]).max() > 0.1  # the walk is not its own mirror
+    # the PD action of the mirrored humanoid: both action maps are mirror-symmetric
+    a_index, a_sign = Fe.action_mirror()
+    for kind in H.PD_ACTION_MAPS:
+        off, scale = H.pd_action_map(kind, *H.joint_limits())
+        np.testing.assert_allclose(off[a_index] * a_sign, off, atol=1e-6)
+        np.testing.assert_allclose(scale[a_index], scale, atol=1e-6)

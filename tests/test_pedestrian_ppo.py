@@ -338,3 +338,40 @@ def test_no_amp_baseline_trains_on_the_task_reward_alone(tmp_path):
     moved = [not np.allclose(a, b) for a, b in zip(jax.tree_util.tree_leaves(init.policy),
                                                     jax.tree_util.tree_leaves(learner.policy))]
     assert any(moved)
+
+
+def test_mirror_loss_makes_the_policy_answer_the_reflected_observation_with_the_reflected_action():
+    import jax.numpy as jnp
+    import optax
+
+    from chatdyn.pedestrian import features as Fe
+    from chatdyn.pedestrian import ppo
+    from chatdyn.rl import normalize
+    from chatdyn.rl.networks import make_mlp
+
+    obs_m = tuple(map(jnp.asarray, Fe.observation_mirror(4, 20)))
+    act_m = tuple(map(jnp.asarray, Fe.action_mirror()))
+    size = Fe.PROPRIO_SIZE + 8 + 20
+    net = make_mlp((32,), 28, act="tanh", out_scale=1.0)
+    params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, size)))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (256, size))
+    stats = normalize.update(normalize.init(size), obs)
+    w = jnp.ones(256).at[:64].set(0.0)  # masked samples count for nothing
+
+    def loss(p, o=obs):
+        return ppo.mirror_loss(lambda x: net.apply(p, x), stats, o, w, obs_m, act_m)
+
+    before = float(loss(params))
+    opt = optax.adam(3e-3)
+    st = opt.init(params)
+    for _ in range(300):
+        g = jax.grad(loss)(params)
+        up, st = opt.update(g, st)
+        params = optax.apply_updates(params, up)
+    held_out = jax.random.normal(jax.random.PRNGKey(2), (256, size))
+    assert before > 0.1 and float(loss(params)) < 0.05 * before
+    assert float(loss(params, held_out)) < 0.2 * before  # equivariance learnt, not the samples
+    # masked samples do not enter: poisoning them changes nothing
+    assert float(loss(params, obs.at[:64].set(1e3))) == pytest.approx(float(loss(params)), rel=1e-5)
+    with pytest.raises(ChatDynError, match="mirror_weight"):
+        ppo.make_train(dataclasses.replace(ppo.TINY, mirror_weight=1.0, hierarchy="skill"), env=object())

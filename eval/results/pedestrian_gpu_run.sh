@@ -22,6 +22,7 @@
 #   Baselines: TRAIN_ARGS="--no-amp" (PPO without AMP); no TRAIN_ARGS = plain AMP with direct PD targets.
 #   Against discriminator dominance: add "--disc-replay 16" (AMP replay of past policy windows), and (session 25, not
 #   trained yet) "--set disc_loss=logistic": BCE and a softplus style reward that is not flat where D is sure.
+#   Against the lopsided run above 2 m/s (session 25, not trained yet): "--set mirror_weight=0.1" (symmetry loss).
 #   Expert windows drawn per clip instead of per frame (runs as likely as the long walks): "--set expert_sampling=clip";
 #   reference-state starts the same way: "--env init_sampling=clip". "mixed" (either option) draws half of each.
 #   PD action space centred on a standing pose instead of the joint ranges' middles (new runs; session 10's lineage,

@@ -7,6 +7,7 @@ positions), so the discriminator compares like with like.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 from chatdyn.pedestrian import humanoid as H
 
@@ -59,6 +60,41 @@ def proprioception(xpos, xquat, body_lin_vel, body_ang_vel) -> jnp.ndarray:
 
 
 PROPRIO_SIZE = 1 + 3 * (H.NUM_BODIES - 1) + 6 * H.NUM_BODIES + 6 * H.NUM_BODIES
+
+
+def observation_mirror(traj_points: int, extra: int) -> tuple[np.ndarray, np.ndarray]:
+    """(index, sign) with `obs[..., index] * sign` the observation of the humanoid reflected through its heading
+    frame's x-z plane (y -> -y, left and right bodies swapped): proprioception, then `traj_points` path points,
+    then `extra` task values kept as they are (part 1's task slots are zeros; a task that fills them must
+    define its own mirror). In the heading frame a reflection is M = diag(1, -1, 1): positions and linear
+    velocities take M, rotations M R M (6-D: columns M c0 and -M c1), angular velocities (pseudo-vectors) -M."""
+    perm = H.MIRROR_BODY_PERM
+    vec = np.array([1.0, -1.0, 1.0])
+    idx, sign = [np.array([0])], [np.array([1.0])]  # root height
+
+    def block(start, bodies, width, s):
+        i = start + (np.asarray(bodies)[:, None] * width + np.arange(width)[None, :])
+        idx.append(i.reshape(-1))
+        sign.append(np.tile(s, len(bodies)))
+        return start + len(bodies) * width
+
+    at = block(1, perm[1:] - 1, 3, vec)  # the 14 bodies after the pelvis, relative to it
+    at = block(at, perm, 6, np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0]))
+    at = block(at, perm, 3, vec)
+    at = block(at, perm, 3, -vec)
+    assert at == PROPRIO_SIZE
+    idx.append(at + np.arange(2 * traj_points))
+    sign.append(np.tile([1.0, -1.0], traj_points))
+    at += 2 * traj_points
+    idx.append(at + np.arange(extra))
+    sign.append(np.ones(extra))
+    return np.concatenate(idx).astype(np.int32), np.concatenate(sign).astype(np.float32)
+
+
+def action_mirror() -> tuple[np.ndarray, np.ndarray]:
+    """(index, sign): `a[..., index] * sign` is the reflected humanoid's PD action, for action maps that are
+    themselves mirror-symmetric (both of humanoid.pd_action_map's)."""
+    return H.MIRROR_JOINT_PERM.astype(np.int32), H.MIRROR_JOINT_SIGN.astype(np.float32)
 
 
 def amp_features(qpos: jnp.ndarray, qvel: jnp.ndarray, xpos: jnp.ndarray) -> jnp.ndarray:

@@ -43,6 +43,7 @@ import optax
 from chatdyn import parallel as par
 from chatdyn.errors import ChatDynError
 from chatdyn.pedestrian import amp
+from chatdyn.pedestrian import features as Fe
 from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv, make_env, select_state, where_batch
 from chatdyn.rl import checkpoint, normalize
 from chatdyn.rl.networks import make_mlp
@@ -74,6 +75,10 @@ class TrainConfig:
     # "lsgan" (AMP's, every run so far) or "logistic" (IsaacGymEnvs/ASE/PACER's); see amp.py. The LSGAN
     # style reward is 0 and flat wherever D(policy) <= -1, where the runs sat (style reward ~0.1).
     disc_loss: str = "lsgan"
+    # mirror symmetry (Yu et al. 2018): adds mirror_weight * |mu(o) - M_a mu(M_o o)|^2 to the policy loss, so the
+    # action for the reflected observation is the reflected action (features.observation_mirror/action_mirror).
+    # Direct PD control only. 0 = off (every run so far); the shipped policy runs lopsided above 2 m/s.
+    mirror_weight: float = 0.0
     w_task: float = 0.5
     # style first: the task weight ramps 0 -> w_task over this many iterations from iteration 0
     # (0 = off). Run 2 (1582 iterations) let the task reward shape the gait while the discriminator
@@ -132,6 +137,17 @@ def expert_window_weights(library, starts: np.ndarray, mode: str) -> np.ndarray:
         return sampling_weights(np.asarray(library.clip_id)[starts], mode)
     except ValueError as e:
         raise ChatDynError(f"expert_sampling: {e}") from None
+
+
+def mirror_loss(mean_fn: Callable, obs_stats, obs: jax.Array, weight: jax.Array, obs_mirror, act_mirror,
+                mean: jax.Array | None = None) -> jax.Array:
+    """Weighted mean over samples of |mu(o) - M_a mu(M_o o)|^2 (TrainConfig.mirror_weight): `mean_fn` maps
+    normalised observations to action means (`mean`: mu(o), when already computed); the raw observation is
+    reflected, then normalised."""
+    mean = mean_fn(normalize.normalize(obs_stats, obs)) if mean is None else mean
+    mean_m = mean_fn(normalize.normalize(obs_stats, obs[:, obs_mirror[0]] * obs_mirror[1]))
+    err = jnp.sum((mean - mean_m[:, act_mirror[0]] * act_mirror[1]) ** 2, axis=-1)
+    return jnp.sum(weight * err) / jnp.maximum(jnp.sum(weight), 1.0)
 
 
 def start_windows(cur: jax.Array, ref_frame: jax.Array, fallen: jax.Array, expert_norm: jax.Array,
@@ -419,6 +435,12 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
                                    f"minibatches; use fewer devices or more envs")
     env = env if env is not None else make_env_for(cfg)
     skill = cfg.hierarchy == "skill"
+    if cfg.mirror_weight < 0 or (cfg.mirror_weight > 0 and cfg.hierarchy != "direct"):
+        raise ChatDynError(f"mirror_weight {cfg.mirror_weight}: must be >= 0, and > 0 only with direct PD control "
+                           f"(hierarchy {cfg.hierarchy!r}: a latent has no mirror)")
+    obs_mirror = tuple(map(jnp.asarray, Fe.observation_mirror(cfg.env.traj_points,
+                                                              cfg.env.task_slots + cfg.env.task_kinds)))
+    act_mirror = tuple(map(jnp.asarray, Fe.action_mirror()))
     R = int(cfg.disc_replay)
     if R < 0 or not 0.0 <= cfg.disc_replay_frac <= 1.0:
         raise ChatDynError(f"disc_replay must be >= 0 and disc_replay_frac in [0, 1], got {R}, {cfg.disc_replay_frac}")
@@ -551,8 +573,13 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
         v = value_net.apply(vp, obs_n)[:, 0]
         vl = wmean((v - batch["ret"]) ** 2)
         ent = jnp.sum(log_std + 0.5 * jnp.log(2 * jnp.pi * jnp.e))
-        return pg + cfg.value_coef * vl - cfg.entropy_coef * ent / D, {
-            "policy_loss": pg, "value_loss": vl, "entropy": ent / D, "clip_frac": wmean(jnp.abs(ratio - 1) > cfg.clip_eps)}
+        sym = jnp.zeros(())
+        if cfg.mirror_weight > 0:
+            sym = mirror_loss(lambda o: policy_dist(pp, o)[0], obs_stats, batch["obs"], w, obs_mirror, act_mirror,
+                              mean) * jnp.sum(w) / n  # this device's share, like wmean's
+        return pg + cfg.value_coef * vl - cfg.entropy_coef * ent / D + cfg.mirror_weight * sym, {
+            "policy_loss": pg, "value_loss": vl, "entropy": ent / D,
+            "clip_frac": wmean(jnp.abs(ratio - 1) > cfg.clip_eps), "mirror_loss": sym}
 
     def local_update(learner, traj, k_upd, replay=None):
         """One device: its rollout shard (T, num_envs / D) through GAE and the minibatch epochs."""
