@@ -138,7 +138,7 @@ def main(argv=None) -> int:
     feats = amp.expert_features(lib)
     mean, std = feats.mean(0), feats.std(0) + 1e-3  # the trainer's normalisation
     starts = lib.window_starts(W)
-    expert = np.stack([((feats[starts + i] - mean) / std) for i in range(W)], axis=1).reshape(len(starts), -1)
+    expert = np.asarray(amp.windows(jnp.asarray((feats - mean) / std), jnp.asarray(starts), W))
     expert_p = expert_window_weights(lib, starts, "mixed")
     raw = policy_windows(args.weights, args.paths, W).reshape(-1, W, Fe.AMP_FEATURE_SIZE)
     speed = np.linalg.norm(raw[:, :, 7:9], axis=-1).mean(1)  # features 7-9: root velocity in the heading frame

@@ -112,6 +112,13 @@ class EnvConfig:
     clip_time_scales: tuple[float, ...] = ()
 
 
+def env_config_from_dict(d: dict) -> EnvConfig:
+    """An EnvConfig back from its JSON form (a checkpoint's or a weight file's): lists back to tuples, since the
+    config is hashed (compiled rollouts are cached by it); unknown keys are ignored, missing ones default."""
+    fields = EnvConfig.__dataclass_fields__
+    return EnvConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in fields})
+
+
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class State:
@@ -470,6 +477,6 @@ def make_env(config: EnvConfig = EnvConfig(), library: MotionLibrary | None = No
     return PedestrianEnv(library, config, path_pool=path_pool)
 
 
-__all__ = ["EnvConfig", "State", "PedestrianEnv", "make_env", "PHYSICS_FIELDS", "physics_model", "random_path",
-           "path_len_of", "body_velocities", "advance_reference_clock", "start_speed", "start_frame_index",
+__all__ = ["EnvConfig", "env_config_from_dict", "State", "PedestrianEnv", "make_env", "PHYSICS_FIELDS", "physics_model",
+           "random_path", "path_len_of", "body_velocities", "advance_reference_clock", "start_speed", "start_frame_index",
            "select_data", "select_state", "where_batch"]

@@ -32,7 +32,7 @@ from chatdyn import parallel as par
 from chatdyn.errors import ChatDynError, PlanError
 from chatdyn.pedestrian import features as Fe
 from chatdyn.pedestrian import humanoid as H
-from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv
+from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv, env_config_from_dict
 from chatdyn.rl import checkpoint, normalize
 from chatdyn.rl.networks import make_mlp
 from chatdyn.schema import ScenePlan
@@ -121,10 +121,7 @@ def hidden_sizes(mlp_params) -> tuple[int, ...]:
 
 
 def _env_config_from(cfg: dict) -> EnvConfig:
-    env = cfg.get("env", cfg) if isinstance(cfg, dict) else {}
-    # JSON lists back to tuples: the config is hashed (compiled rollouts are cached by it)
-    return EnvConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in env.items()
-                        if k in EnvConfig.__dataclass_fields__})
+    return env_config_from_dict(cfg.get("env", cfg) if isinstance(cfg, dict) else {})
 
 
 def load_policy(path: str | Path) -> Policy:

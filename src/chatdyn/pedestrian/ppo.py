@@ -44,7 +44,8 @@ from chatdyn import parallel as par
 from chatdyn.errors import ChatDynError
 from chatdyn.pedestrian import amp
 from chatdyn.pedestrian import features as Fe
-from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv, make_env, select_state, where_batch
+from chatdyn.pedestrian.env import (EnvConfig, PedestrianEnv, env_config_from_dict, make_env, select_state,
+                                   where_batch)
 from chatdyn.rl import checkpoint, normalize
 from chatdyn.rl.networks import make_mlp
 
@@ -401,10 +402,10 @@ def warm_start_from(policy, cfg: TrainConfig) -> Callable[[Learner], Learner]:
 
 def config_from_dict(d: dict) -> TrainConfig:
     """A TrainConfig back from its JSON form (lists -> tuples, nested env); unknown keys are ignored."""
-    tf, ef = TrainConfig.__dataclass_fields__, EnvConfig.__dataclass_fields__
+    tf = TrainConfig.__dataclass_fields__
     tup = lambda v: tuple(v) if isinstance(v, list) else v  # noqa: E731
-    env = EnvConfig(**{k: tup(v) for k, v in (d.get("env") or {}).items() if k in ef})
-    return TrainConfig(**{k: tup(v) for k, v in d.items() if k in tf and k != "env"}, env=env)
+    return TrainConfig(**{k: tup(v) for k, v in d.items() if k in tf and k != "env"},
+                       env=env_config_from_dict(d.get("env") or {}))
 
 
 def restore_checkpoint_file(path) -> tuple[Learner, int, dict, dict]:
