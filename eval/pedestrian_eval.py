@@ -63,10 +63,19 @@ SPEED_BINS = (0.0, 1.0, 1.5, 2.0, 2.5, float("inf"))  # m/s of a path's mean spe
 START_BINS = (0.0, 1.0, 2.0, 2.5, float("inf"))
 START_S = 3.0
 FAST_START = 2.0
+# fall_contexts: what the path asked in the second before a fall, first match in this order
+FALL_CONTEXTS = ("start", "speed change", "turn", "fast", "walking")
+FALL_LOOKBACK = 30  # frames
+FALL_HARD_ACCEL = 2.5  # m/s^2 of the path's speed change (the generator's limit is 3.75)
+FALL_TURN_RATE = 90.0  # deg/s of the path's direction, where it moves faster than FALL_MOVING
+FALL_MOVING = 0.2  # m/s
+FALL_ROWS = 64  # falls listed one by one in the JSON (a baseline that always falls would list every path)
 GAIT_WINDOW = 90  # frames (3 s: several steps) of a cadence sample
 GAIT_MIN_SPEED = 0.3  # m/s: slower windows have no gait to count
 STEP_HYSTERESIS = 0.03  # m: the fore-aft gap between the feet must pass +-3 cm for a step to count
 GAIT_BINS = (0.3, 1.0, 1.5, 2.5, float("inf"))
+POSTURE_BINS = (0.3, 1.0, 1.5, 2.0, 2.5, float("inf"))  # m/s of a frame's root speed
+POSTURE_HALF = 5  # frames either side: the root's travel over a third of a second (one step) gives its direction
 FEATURE_GROUPS = {"kinetic_h": slice(0, 15), "kinetic_v": slice(15, 30), "acceleration": slice(30, 45)}
 
 
@@ -176,6 +185,43 @@ def error_budget(paths: np.ndarray, ef: np.ndarray, fell: np.ndarray) -> dict:
     fast = up & (v0 >= FAST_START)
     return {"fallen_share": float(ef[fell].sum()) / total, "fast_start_share": float(ef[fast, :n0].sum()) / total,
             "E_f_upright_after_start": mean(ef[up, n0:]), "start_s": n0 / FPS, "by_start_speed": rows}
+
+
+def fall_contexts(paths: np.ndarray, fell: np.ndarray) -> dict:
+    """Each fallen path's first fall by what its path asked over the FALL_LOOKBACK frames before it, the
+    first of FALL_CONTEXTS that applies: "start" (the fall comes within START_S of the start), "speed
+    change" (the path's speed changes at FALL_HARD_ACCEL or more), "turn" (its direction turns at
+    FALL_TURN_RATE or more where it moves), "fast" (mean speed FAST_START or more), else "walking".
+    paths (n, T, 2), fell (n, T) per frame. Returns counts per context and one row per fall (path index,
+    frame, context, the window's mean speed, peak |acceleration| and peak turn rate), to replay it: the
+    first FALL_ROWS of them, and how many more there were."""
+    counts, rows = {c: 0 for c in FALL_CONTEXTS}, []
+    for i in np.flatnonzero(fell.any(axis=1)):
+        f = int(np.argmax(fell[i]))
+        seg = np.diff(paths[i, max(f - FALL_LOOKBACK, 0):f + 1], axis=0) * FPS  # (frames, 2) velocity
+        if len(seg) == 0:  # fell at frame 0: the start itself
+            seg = np.zeros((1, 2))
+        speed = np.linalg.norm(seg, axis=-1)
+        accel = np.abs(np.diff(speed)) * FPS if len(speed) > 1 else np.zeros(1)
+        moving = speed > FALL_MOVING
+        turn = 0.0
+        if moving.sum() > 1:
+            ang = np.unwrap(np.arctan2(seg[moving, 1], seg[moving, 0]))
+            turn = float(np.degrees(np.abs(np.diff(ang))).max() * FPS)
+        stats = {"speed": float(speed.mean()), "accel": float(accel.max(initial=0.0)), "turn_deg_s": turn}
+        if f < START_S * FPS:
+            ctx = "start"
+        elif stats["accel"] >= FALL_HARD_ACCEL:
+            ctx = "speed change"
+        elif turn >= FALL_TURN_RATE:
+            ctx = "turn"
+        elif stats["speed"] >= FAST_START:
+            ctx = "fast"
+        else:
+            ctx = "walking"
+        counts[ctx] += 1
+        rows.append({"path": int(i), "frame": f, "context": ctx, **stats})
+    return {"counts": counts, "falls": rows[:FALL_ROWS], "falls_not_listed": max(len(rows) - FALL_ROWS, 0)}
 
 
 def path_distance(points: np.ndarray, path: np.ndarray) -> np.ndarray:
@@ -301,6 +347,51 @@ def gait_summary(samples: np.ndarray) -> list[dict]:
     return out
 
 
+def posture_samples(qpos: np.ndarray, ok: np.ndarray | None = None) -> np.ndarray:
+    """(n, T, 35) MuJoCo qpos -> (m, 5) rows per upright moving frame: root speed (m/s), the direction of
+    travel minus the pelvis heading (degrees, signed: + when the pelvis is turned right of where it goes),
+    the root's lateral velocity in the heading frame (m/s, + to the left), and the right and left
+    shoulder_x angles (degrees; abduction is - on the right, + on the left).
+
+    A lopsided gait (pelvis turned one way off the path, arms thrown out) shows here where the kinetic
+    FID only sees "different"; the library holds every clip and its mirror, so its signed means are ~0.
+    Frames closer than POSTURE_HALF to a clip's ends, after a fall (`ok` False) or slower than
+    GAIT_MIN_SPEED are left out."""
+    from chatdyn.pedestrian import humanoid as H
+
+    rs, ls = 7 + H.JOINT_NAMES.index("right_shoulder_x"), 7 + H.JOINT_NAMES.index("left_shoulder_x")
+    rows = []
+    k = POSTURE_HALF
+    for i, q in enumerate(qpos):
+        if len(q) <= 2 * k:
+            continue
+        vel = (q[2 * k:, :2] - q[:-2 * k, :2]) / (2 * k / FPS)  # frames k .. T-k-1
+        w, x, y, z = (q[k:-k, 3 + j] for j in range(4))
+        yaw = np.arctan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))  # features.heading, in numpy
+        speed = np.linalg.norm(vel, axis=-1)
+        off = np.angle(np.exp(1j * (np.arctan2(vel[:, 1], vel[:, 0]) - yaw)))
+        lateral = -np.sin(yaw) * vel[:, 0] + np.cos(yaw) * vel[:, 1]
+        keep = speed >= GAIT_MIN_SPEED
+        if ok is not None:
+            keep &= ok[i, k:len(q) - k]
+        rows.append(np.stack([speed, np.degrees(off), lateral, np.degrees(q[k:-k, rs]), np.degrees(q[k:-k, ls])],
+                             -1)[keep])
+    return np.concatenate(rows) if rows else np.zeros((0, 5))
+
+
+def posture_summary(samples: np.ndarray) -> list[dict]:
+    """Per POSTURE_BINS speed bin of posture_samples rows: frames, mean signed and mean absolute heading
+    offset (deg), mean lateral velocity (m/s), mean right / left shoulder_x (deg)."""
+    out = []
+    for lo, hi in zip(POSTURE_BINS[:-1], POSTURE_BINS[1:]):
+        s = samples[(samples[:, 0] >= lo) & (samples[:, 0] < hi)]
+        mean = (lambda c: float(c.mean())) if len(s) else (lambda c: None)
+        out.append({"lo": lo, "hi": hi, "frames": int(len(s)), "offset_deg": mean(s[:, 1]),
+                    "abs_offset_deg": mean(np.abs(s[:, 1])), "lateral_m_s": mean(s[:, 2]),
+                    "shoulder_x_right_deg": mean(s[:, 3]), "shoulder_x_left_deg": mean(s[:, 4])})
+    return out
+
+
 def _standardised(feats: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Both feature sets in the reference windows' standard units."""
     mu, sd = ref.mean(0), ref.std(0) + 1e-6
@@ -330,7 +421,9 @@ def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx") -> tupl
     upright = ~np.logical_or.accumulate(rec["fell"][:, :n], axis=1)  # frames before a path's first fall
     foot = foot_contact_summary([foot_contact_samples(rec["xpos"][:, :n], rec["xquat"][:, :n], upright)])
     gait = gait_summary(gait_samples(rec["xpos"][:, :n], upright))
-    return {"foot": foot, "gait": gait, "E_f": float(ef.mean()), "E_path": float(ep.mean()), "E_f_no_fall": float(ef[~fell].mean()) if (~fell).any()
+    posture = posture_summary(posture_samples(rec["qpos"][:, :n], upright))
+    return {"foot": foot, "gait": gait, "posture": posture, "fall_contexts": fall_contexts(paths, rec["fell"][:, :n]),
+            "E_f": float(ef.mean()), "E_path": float(ep.mean()), "E_f_no_fall": float(ef[~fell].mean()) if (~fell).any()
             else float("nan"), "fall_rate": float(fell.mean()), "paths": int(len(paths)), "frames": int(n),
             "finite": finite, "by_speed": by_speed(paths, ef, fell), "budget": error_budget(paths, ef, fell)}, feats
 
@@ -417,11 +510,33 @@ def markdown(result: dict) -> str:
                                                             if r is not None]:
         if g:
             lines.append(f"| {name} | {gait_cells(g)} |")
+    lines += ["", "Posture (held-out paths, upright frames; by the root's speed: direction of travel minus pelvis heading "
+              "in degrees, signed / absolute; lateral root velocity in m/s; right / left shoulder_x in degrees; "
+              "frames; see posture_samples):", "", *_speed_bin_header(POSTURE_BINS)]
+
+    def posture_cells(rows):
+        return " | ".join(f"{fmt(b['offset_deg'], 1)} / {fmt(b['abs_offset_deg'], 1)}, {fmt(b['lateral_m_s'], 2)}, "
+                          f"{fmt(b['shoulder_x_right_deg'], 0)} / {fmt(b['shoulder_x_left_deg'], 0)} ({b['frames']})"
+                          if b["frames"] else "—" for b in rows)
+
+    for name, g in [("reference clips", ref.get("posture"))] + [(n, r.get("posture")) for n, r in result["methods"].items()
+                                                               if r is not None]:
+        if g:
+            lines.append(f"| {name} | {posture_cells(g)} |")
     lines += ["", "Held-out paths by their mean speed (falls / paths, E_f in m):", "",
               *_speed_bin_header(SPEED_BINS)]
     for name, r in result["methods"].items():
         if r is not None and r.get("by_speed"):
             lines.append(f"| {name} | " + " | ".join(f"{b['falls']} / {b['paths']}, {fmt(b['E_f'])}" for b in r["by_speed"]) + " |")
+    contexts = [(n, r["fall_contexts"]) for n, r in result["methods"].items() if r is not None and r.get("fall_contexts")]
+    if contexts:
+        lines += ["", f"Falls on the held-out paths by what the path asked in the {FALL_LOOKBACK / FPS:g} s before each "
+                      f"(first that applies: within {START_S:g} s of the start; speed changing at >= {FALL_HARD_ACCEL:g} "
+                      f"m/s^2; turning at >= {FALL_TURN_RATE:g} deg/s; mean speed >= {FAST_START:g} m/s; else walking; "
+                      "the JSON lists each fall's path and frame):", "",
+                  "| Method | " + " | ".join(FALL_CONTEXTS) + " |", "|---|" + "---|" * len(FALL_CONTEXTS)]
+        for name, c in contexts:
+            lines.append(f"| {name} | " + " | ".join(str(c["counts"][k]) for k in FALL_CONTEXTS) + " |")
     budgets = [(n, r["budget"]) for n, r in result["methods"].items() if r is not None and r.get("budget")]
     if budgets:
         b0 = budgets[0][1]
@@ -480,6 +595,9 @@ def main(argv=None) -> int:
                                                "foot": reference_foot_contact(library),
                                                "gait": gait_summary(np.concatenate(
                                                    [gait_samples(library.body_pos[None, st:st + n])
+                                                    for st, n in zip(library.clip_start, library.clip_len)])),
+                                               "posture": posture_summary(posture_samples(
+                                                   [library.qpos[st:st + n]
                                                     for st, n in zip(library.clip_start, library.clip_len)]))},
               "methods": {}}
     for name, w in (("ours (PPO + AMP)", args.weights), ("PPO without AMP", args.no_amp_weights),
@@ -499,7 +617,8 @@ def main(argv=None) -> int:
         r.update({"l-FID": lo["FID"], "l-Div": lo["Div"], "low": r_low, "weights": str(w), "control": control,
                   "meta": {k: policy.meta.get(k) for k in ("command", "iteration", "device") if k in policy.meta}})
         result["methods"][name] = r
-        print(name, json.dumps({k: v for k, v in r.items() if k not in ("low", "meta", "planner")}), flush=True)
+        print(name, json.dumps({k: v for k, v in r.items() if k not in ("low", "meta", "planner", "fall_contexts")}),
+              flush=True)
     ours = result["methods"]["ours (PPO + AMP)"]
     if result["methods"]["AMP, direct PD"] is None and ours["control"] == "direct PD targets":
         # the policy given as ours is itself of the baseline's form: say so rather than compare it to nothing

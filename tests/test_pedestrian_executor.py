@@ -238,6 +238,37 @@ def test_gait_and_feature_groups_on_known_motion():
     assert g["kinetic_h"] < 1e-6 and g["kinetic_v"] < 1e-6 and g["acceleration"] == pytest.approx(15.0, rel=0.05)
 
 
+def test_posture_reads_a_turned_pelvis_and_the_shoulders():
+    import pedestrian_eval as pe
+    from chatdyn.pedestrian import humanoid as H
+
+    T = 40
+    q = np.zeros((1, T, 7 + H.NUM_JOINTS))
+    q[0, :, 0] = 2.2 * np.arange(T) / pe.FPS  # 2.2 m/s along +x
+    yaw = np.radians(20.0)  # the pelvis turned 20 degrees left (counter-clockwise) of where it goes
+    q[0, :, 3], q[0, :, 6] = np.cos(yaw / 2), np.sin(yaw / 2)
+    q[0, :, 7 + H.JOINT_NAMES.index("right_shoulder_x")] = np.radians(-50.0)
+    q[0, :, 7 + H.JOINT_NAMES.index("left_shoulder_x")] = np.radians(40.0)
+    rows = pe.posture_samples(q)
+    assert len(rows) == T - 2 * pe.POSTURE_HALF  # frames near the ends have no centred travel direction
+    np.testing.assert_allclose(rows[0], [2.2, -20.0, -2.2 * np.sin(yaw), -50.0, 40.0], rtol=1e-6, atol=1e-9)
+    b = pe.posture_summary(rows)
+    fast = b[pe.POSTURE_BINS.index(2.0)]
+    assert fast["frames"] == len(rows) and fast["offset_deg"] == pytest.approx(-20.0)
+    assert fast["abs_offset_deg"] == pytest.approx(20.0) and b[0]["frames"] == 0 and b[0]["offset_deg"] is None
+    mirrored = q.copy()  # the mirror gait: turned right, arms swapped
+    mirrored[0, :, 6] *= -1
+    mirrored[0, :, 7 + H.JOINT_NAMES.index("right_shoulder_x")] = np.radians(-40.0)
+    mirrored[0, :, 7 + H.JOINT_NAMES.index("left_shoulder_x")] = np.radians(50.0)
+    both = pe.posture_summary(np.concatenate([rows, pe.posture_samples(mirrored)]))[pe.POSTURE_BINS.index(2.0)]
+    assert both["offset_deg"] == pytest.approx(0.0, abs=1e-6) and both["lateral_m_s"] == pytest.approx(0.0, abs=1e-9)
+    assert both["abs_offset_deg"] == pytest.approx(20.0) and both["shoulder_x_right_deg"] == pytest.approx(-45.0)
+    ok = np.ones((1, T), bool)
+    ok[0, 20:] = False  # frames after a fall are left out
+    assert len(pe.posture_samples(q, ok)) == 20 - pe.POSTURE_HALF
+    assert pe.posture_samples(np.zeros((1, T, q.shape[-1]))).shape == (0, 5)  # standing: no travel direction
+
+
 def test_foot_contact_on_known_motion():
     import pedestrian_eval as pe
     from chatdyn.pedestrian import humanoid as H
@@ -301,3 +332,33 @@ def test_disc_probe_arm_mask_covers_exactly_the_arms_features():
     f = np.stack([np.asarray(Fe.amp_features(q, np.zeros(34), x)) for q, x in zip(qpos, xpos)])
     moved = np.abs(f[1] - f[0]) > 1e-6
     assert moved.any() and not (moved & ~mask).any()
+
+
+def test_fall_contexts_name_what_the_path_asked_before_each_fall():
+    import pedestrian_eval as pe
+
+    T = 300
+    t = np.arange(T) / pe.FPS
+
+    def along_x(speed):  # (T,) m/s -> (T, 2) path
+        return np.stack([np.concatenate([[0.0], np.cumsum(speed[1:]) / pe.FPS]), np.zeros(T)], -1)
+
+    walk = along_x(np.full(T, 1.2))
+    brake = along_x(np.where(t < 6.5, 2.0, np.maximum(2.0 - 3.0 * (t - 6.5), 0.0)))  # 3 m/s^2 to a stop
+    run = along_x(np.full(T, 2.6))
+    ang = np.where(t < 6.5, 0.0, np.radians(120.0) * (t - 6.5))  # 120 deg/s at 1 m/s
+    turn = np.stack([np.concatenate([[0.0], np.cumsum(np.cos(ang[1:]))]), np.concatenate([[0.0], np.cumsum(np.sin(ang[1:]))])], -1) / pe.FPS
+    paths = np.stack([walk, brake, run, turn, walk, walk])
+    fell = np.zeros((6, T), bool)
+    for i, f in enumerate([240, 210, 240, 210, 45, -1]):  # the last path does not fall
+        if f >= 0:
+            fell[i, f:] = True
+    c = pe.fall_contexts(paths, fell)
+    assert [r["context"] for r in c["falls"]] == ["walking", "speed change", "fast", "turn", "start"]
+    assert [r["path"] for r in c["falls"]] == [0, 1, 2, 3, 4] and c["falls"][1]["frame"] == 210
+    assert c["counts"] == {"start": 1, "speed change": 1, "turn": 1, "fast": 1, "walking": 1}
+    assert c["falls"][1]["accel"] == pytest.approx(3.0, rel=1e-6) and c["falls"][3]["turn_deg_s"] == pytest.approx(120.0, rel=1e-3)
+    assert c["falls"][0]["speed"] == pytest.approx(1.2) and c["falls_not_listed"] == 0
+    many = pe.fall_contexts(np.repeat(walk[None], pe.FALL_ROWS + 3, 0), np.ones((pe.FALL_ROWS + 3, T), bool))
+    assert many["counts"]["start"] == pe.FALL_ROWS + 3 and len(many["falls"]) == pe.FALL_ROWS
+    assert many["falls_not_listed"] == 3  # a fall at frame 0 is a start, and none goes uncounted

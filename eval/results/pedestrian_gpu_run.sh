@@ -8,7 +8,8 @@
 #     --set expert_sampling=mixed --env init_sampling=clip --env path_start_speed=mixed --env hold_start_speed=true
 #     --env clip_time_scales=0.8,1.25" EVAL=1 ... 6.3
 #   (session 25 added the last two: frame starts' paths hold their start speed for a first segment, and the training
-#   library also plays every clip at 0.8x and 1.25x, which fills 1.8-2.8 m/s; iterations 1-899 had neither)
+#   library also plays every clip at 0.8x and 1.25x, which fills 1.8-2.8 m/s; iterations 1-899 had neither; session 26
+#   trained 900-2517 with them and shipped 1993, whose checkpoint the tree holds)
 #   Hierarchical control (two stages; each stage's $OUT/ckpt goes to its own train/checkpoints/ folder). The skill
 #   lineage of session 14 trains in CG 3 physics from a standing-pose PD offset, line search 2 since session 21; continue
 #   it with all of these options every call (a resumed run's config is --config full plus this call's options, not the
