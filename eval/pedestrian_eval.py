@@ -36,8 +36,13 @@ Any weight file written by `train/train_pedestrian.py --export`, or a training c
   hover over or dip into the floor by a few mm, so their penetration is no physics figure).
 * E_f's budget (error_budget): the share of the summed frame error on fallen paths (a fallen body stays
   down while its path goes on) and in the first 3 s of upright paths that start at 2 m/s or faster (the
-  executor starts from walking frames at 1.35-1.84 m/s, so these begin behind), the upright paths'
+  executor starts from walking frames of at most 1.84 m/s, so these begin behind), the upright paths'
   E_f after their first 3 s, and start-speed bins with both parts: what a better policy has to fix.
+* Posture (posture_samples): per upright frame by root speed, the direction of travel against the pelvis
+  heading, the lateral root velocity and the shoulders' abduction, against the clips' (every clip has its
+  mirror there, so their signed means are 0): a lopsided gait shows as a signed offset. Fall contexts
+  (fall_contexts): each fall by what its path asked in the second before it (start, speed change,
+  turn, fast, walking), with path index and frame in the JSON to replay it.
 """
 
 from __future__ import annotations

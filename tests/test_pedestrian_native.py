@@ -23,7 +23,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "eval"))
 
 N_FRAMES = 64
 OPEN_LOOP_STEPS = 15
-BOUND_15 = 0.15  # m, pelvis gap after 15 open-loop steps (measured 0.08)
+BOUND_15 = 0.25  # m, pelvis gap after 15 open-loop steps (measured 0.08 from frames of the recorded walk, 0.16 from
+# the speed-matched start frames of session 26: random actions after a contact diverge fast; closed-loop agreement
+# is the eval's, MJX against C MuJoCo)
 FOLLOW_TOL = 0.03  # m, |mean following error native - MJX| over the paths up in both (measured 0.009 of 0.12)
 
 
@@ -177,7 +179,7 @@ def test_start_velocities_follow_the_path_start_speed(policy):
     for i in (3, 5):  # standing still, and 0.2 m/s: both start at rest
         np.testing.assert_allclose(v[i], executor.REST_START_VEL_SCALE * v1[i])
     frame_speed = np.linalg.norm(v1[:, :2], axis=1)
-    assert (frame_speed > 1.0).all()  # the start frames are walks
+    assert (frame_speed > 0.7).all()  # the start frames are walks (the slowest: the walk played at 0.8x)
     path_speed = np.linalg.norm(paths[:, 10] - paths[:, 0], axis=1) * 3  # over the first third of a second
     for i in (0, 1, 2, 4):  # moving starts: scaled toward the path's speed, within [lo, hi]
         want = np.clip(path_speed[i] / frame_speed[i], lo, hi)
@@ -193,10 +195,8 @@ def mjx_open_loop(policy):
 
     from chatdyn.pedestrian import executor
     from chatdyn.pedestrian.env import PedestrianEnv
-    from chatdyn.pedestrian.motion.library import load_default_library
 
-    env = PedestrianEnv(load_default_library(clips=executor.INIT_CLIPS),
-                        executor.rollout_env_config(policy.env_config, N_FRAMES))
+    env = PedestrianEnv(executor.start_library(), executor.rollout_env_config(policy.env_config, N_FRAMES))
     paths = _paths(env.path_len)
     keys = jax.random.split(jax.random.PRNGKey(7), len(paths))
     actions = np.clip(np.random.default_rng(0).normal(size=(OPEN_LOOP_STEPS, len(paths), env.action_size)) * 0.3,
@@ -272,7 +272,7 @@ def test_open_loop_physics_tracks_mjx(policy, mjx_open_loop):
     assert airborne[0].any() and err[airborne].max() < 1e-4, err[airborne]
     # With contacts the two differ by construction (native.py's module doc: MJX keeps only box corners within
     # 1 mm of the deepest one, C MuJoCo all penetrating corners), so the gap grows from the first foot
-    # contact; measured up to 80 mm after 15 steps (0.5 s) of these random actions.
+    # contact; measured up to 80-160 mm after 15 steps (0.5 s) of these random actions.
     assert err.max() < BOUND_15, err.max(axis=1)
 
 

@@ -86,7 +86,7 @@ class EnvConfig:
     rest_start_vel_scale: float = 1.0
     # Executor only (1, 1 = off, as in training): a path that does not start at rest starts with its frame's
     # velocities scaled by the path's start speed over the frame's root speed, clipped to [min, max]. The
-    # start frames are walks at 1.35-1.84 m/s; a path starting at 2.5 m/s otherwise begins ~1 m/s too slow
+    # start frames are walks at 0.82-1.84 m/s; a path starting at 2.5 m/s otherwise begins ~1 m/s too slow
     # and the humanoid lags for its first seconds (see executor.START_VEL_SCALE).
     start_vel_scale_min: float = 1.0
     start_vel_scale_max: float = 1.0

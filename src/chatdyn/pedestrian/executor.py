@@ -42,6 +42,11 @@ FPS = 30.0
 FRAME_MULTIPLE = 64
 MIN_BATCH = 4
 INIT_CLIPS = ("motions/isaaclab_amp/humanoid_walk.npz",)  # reference starts: a walking pose
+# The start clips are also played at these speeds (motion.format.time_scaled): the walk at 0.8x gives start frames
+# at 0.82-1.47 m/s beside the recorded 1.35-1.84, which START_FRAME_MATCH picks by the path's start speed. Not
+# 1.25x (up to 2.3 m/s) nor the run: the shipped policy (1993) falls about a second after a start that fast
+# (session 26, 1024 held-out paths: 23 and 29 of the 126 starts at >= 2.5 m/s fell, against 3 from walking frames).
+INIT_TIME_SCALES = (0.8,)
 # m: the observed path waits while the humanoid is further than this behind it (EnvConfig.max_lead);
 # inside the 3 m at which the shipped policy's training episodes ended
 MAX_LEAD = 2.0
@@ -52,16 +57,19 @@ MAX_LEAD = 2.0
 # more, 0.6 lurched more.
 REST_START_VEL_SCALE = 0.3
 # Any other path starts with its frame's velocities scaled by the path's start speed over the frame's, clipped
-# to this range (EnvConfig.start_vel_scale_min/max): the start frames walk at 1.35-1.84 m/s, so a fast path
+# to this range (EnvConfig.start_vel_scale_min/max): the start frames walk at 0.82-1.84 m/s, so a fast path
 # began too slow and lagged for its first seconds. Shipped export, C MuJoCo, held-out 10 s paths, E_f without
 # falls: 0.141 -> 0.124 m (1024 paths, seed 0), 0.133 -> 0.119 (768, seed 7); falls 14 -> 13 and 12 -> 14. A
-# higher cap fell more (1.2: 1.7 %, 1.3: 2.0 % on the 1024); slowing slow starts did nothing (session 18).
-START_VEL_SCALE = (1.0, 1.15)
-# m/s (EnvConfig.start_frame_match; 0 = off): draw the start frame by the path's start speed. Off: the shipped
-# policy falls about a second after a running start (with the run clip among INIT_CLIPS and 0.4, 45 of 256 held-out
-# paths fell, 6 without; pedestrian_runs.md, session 23), and so does one fine-tuned with path_start_speed="frame"
-# (899 iterations: 107 of 1024 fell, 23 with walking starts; session 24).
-START_FRAME_MATCH = 0.0
+# higher cap fell more (1.2: 1.7 %, 1.3: 2.0 % on the 1024); slowing slow starts did nothing (session 18). The
+# floor is 0.9 since the start frames are matched to the path's speed (START_FRAME_MATCH, session 26).
+START_VEL_SCALE = (0.9, 1.15)
+# m/s (EnvConfig.start_frame_match; 0 = off): draw the start frame among the start clips' frames within this of the
+# path's start speed (the nearest ones if none is), instead of any. With INIT_TIME_SCALES, the shipped policy 1993 on
+# the 1024 held-out 10 s paths (C MuJoCo; pedestrian_runs.md, session 26): seed 0 E_f 0.127 -> 0.099 m, falls
+# 1.9 -> 1.6 %, FID 269 -> 262; seed 1 0.133 -> 0.115 m, falls 2.1 -> 2.4 %, FID 286 -> 310 (40 and 41 falls in
+# the 2048). Policies fall about a second after a running start drawn so (the run clip among INIT_CLIPS:
+# sessions 23, 24, 26), which is why the start clips stay a walk.
+START_FRAME_MATCH = 0.3
 # control steps over which a path's end velocity is measured (0.2 s) for its continuation (extend_path)
 END_VELOCITY_FRAMES = 6
 
@@ -196,11 +204,16 @@ def rollout_env_config(env_config: EnvConfig, n_frames: int, max_lead: float | N
                                start_frame_match=START_FRAME_MATCH)
 
 
-@lru_cache(maxsize=8)
-def _env(env_config: EnvConfig, n_frames: int) -> PedestrianEnv:
+def start_library():
+    """The executor's start frames: INIT_CLIPS (with mirrors) at their recorded speed and at INIT_TIME_SCALES."""
     from chatdyn.pedestrian.motion.library import load_default_library
 
-    return PedestrianEnv(load_default_library(clips=INIT_CLIPS), rollout_env_config(env_config, n_frames))
+    return load_default_library(clips=INIT_CLIPS, time_scales=INIT_TIME_SCALES)
+
+
+@lru_cache(maxsize=8)
+def _env(env_config: EnvConfig, n_frames: int) -> PedestrianEnv:
+    return PedestrianEnv(start_library(), rollout_env_config(env_config, n_frames))
 
 
 @lru_cache(maxsize=8)

@@ -80,16 +80,15 @@ def _mj_model(physics: tuple) -> mujoco.MjModel:
 
 @lru_cache(maxsize=1)
 def _reference_library():
-    from chatdyn.pedestrian.executor import INIT_CLIPS
-    from chatdyn.pedestrian.motion.library import load_default_library
+    from chatdyn.pedestrian.executor import start_library
 
-    lib = load_default_library(clips=INIT_CLIPS)
+    lib = start_library()
     return np.asarray(lib.qpos, np.float32), np.asarray(lib.qvel, np.float32)
 
 
 @lru_cache(maxsize=16)
 def native_env(cfg: EnvConfig) -> NativeEnv:
-    """The native counterpart of PedestrianEnv(load_default_library(INIT_CLIPS), cfg) (cfg: a rollout config)."""
+    """The native counterpart of PedestrianEnv(executor.start_library(), cfg) (cfg: a rollout config)."""
     m = mj_model_for(cfg)
     substeps = int(round(1.0 / (cfg.control_hz * m.opt.timestep)))
     if substeps < 1 or abs(substeps * m.opt.timestep * cfg.control_hz - 1) > 1e-3:
