@@ -156,6 +156,22 @@ def test_init_sampling_clip_starts_every_clip_alike():
         PedestrianEnv(lib, EnvConfig(init_sampling="speed"))
 
 
+def test_init_max_speed_keeps_starts_at_the_speeds_paths_ask_for():
+    from chatdyn.pedestrian.motion.library import load_default_library
+
+    lib = load_default_library(clips=("motions/isaaclab_amp/humanoid_walk.npz", "motions/isaaclab_amp/humanoid_run.npz"))
+    speed = np.linalg.norm(np.asarray(lib.qvel)[:, :2], axis=1)
+    keys = jax.random.split(jax.random.PRNGKey(6), 600)
+    for mode in ("frame", "clip", "mixed"):
+        env = PedestrianEnv(lib, EnvConfig(fallen_init_prob=0.0, perturb_init_prob=0.0, init_sampling=mode,
+                                           init_max_speed=2.5))
+        frame = np.asarray(jax.jit(jax.vmap(lambda k: env._init_pose(k)[3]))(keys))
+        assert (speed[frame] <= 2.5).all(), mode  # no run frame (3.5 m/s) starts an episode
+        assert len(np.unique(frame)) > 0.5 * (speed <= 2.5).sum(), mode  # the walk frames all still start some
+    with pytest.raises(ValueError, match="init_max_speed"):
+        PedestrianEnv(lib, EnvConfig(init_max_speed=0.1))
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not HAVE_DATA, reason="shared motion data not present")
 def test_start_speed_ties_paths_to_start_frames():

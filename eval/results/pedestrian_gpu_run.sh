@@ -9,7 +9,8 @@
 #     --env clip_time_scales=0.8,1.25" EVAL=1 ... 6.3
 #   (session 25 added the last two: frame starts' paths hold their start speed for a first segment, and the training
 #   library also plays every clip at 0.8x and 1.25x, which fills 1.8-2.8 m/s; iterations 1-899 had neither; session 26
-#   trained 900-2517 with them and shipped 1993, whose checkpoint the tree holds)
+#   trained 900-2517 with them and shipped 1993, whose checkpoint the tree holds; next: add "--env init_max_speed=3.0"
+#   (no starts from the 1.25x runs at 4.4 m/s, which fell) and "--set mirror_weight=0.05", see pedestrian_runs.md)
 #   Hierarchical control (two stages; each stage's $OUT/ckpt goes to its own train/checkpoints/ folder). The skill
 #   lineage of session 14 trains in CG 3 physics from a standing-pose PD offset, line search 2 since session 21; continue
 #   it with all of these options every call (a resumed run's config is --config full plus this call's options, not the

@@ -110,6 +110,11 @@ class EnvConfig:
     # (motion.format.time_scaled; e.g. 0.8,1.25), for the discriminator's windows and the starts. The shared
     # clips have no motion between 1.8 and 2.8 m/s (walks <= 1.8, jog 2.8, runs 3.5), where paths go.
     clip_time_scales: tuple[float, ...] = ()
+    # Training (0 = off): reference-state starts only from library frames whose root speed is at most this (m/s).
+    # With clip_time_scales 1.25 the runs start at 4.4 m/s, beyond max_speed; with hold_start_speed their paths hold
+    # that speed, and the shipped policy fell from 67-89 % of such starts within 1.8 s (session 26 probe), a quarter
+    # of the "frame" starts spent on speeds no path asks for.
+    init_max_speed: float = 0.0
 
 
 def env_config_from_dict(d: dict) -> EnvConfig:
@@ -302,9 +307,17 @@ class PedestrianEnv:
         if config.path_start_speed not in ("random", "frame", "mixed"):
             raise ValueError(f"path_start_speed {config.path_start_speed!r}: expected 'random', 'frame' or 'mixed'")
         try:
-            self._init_p = jnp.asarray(sampling_weights(library.clip_id, config.init_sampling), jnp.float32)
+            init_p = sampling_weights(library.clip_id, config.init_sampling)
         except ValueError as e:
             raise ValueError(f"init_sampling: {e}") from None
+        self._frame_p = None  # "frame" sampling: uniform over all frames (randint), unless capped below
+        if config.init_max_speed > 0:
+            slow = np.linalg.norm(np.asarray(library.qvel)[:, :2], axis=-1) <= config.init_max_speed
+            if not slow.any():
+                raise ValueError(f"init_max_speed {config.init_max_speed} m/s: no library frame is that slow")
+            init_p = np.where(slow, init_p, 0.0) / np.where(slow, init_p, 0.0).sum()
+            self._frame_p = jnp.asarray(slow / slow.sum(), jnp.float32)
+        self._init_p = jnp.asarray(init_p, jnp.float32)
         self.library = library
         self._data0 = mjx.make_data(self.model)
         self.obs_size = Fe.PROPRIO_SIZE + 2 * config.traj_points + config.task_slots + config.task_kinds
@@ -361,8 +374,10 @@ class PedestrianEnv:
         # (the executor's native starts repeat these draws)
         if path_speed is not None and self.cfg.start_frame_match > 0:
             i = start_frame_index(k_frame, self._ref_speed, path_speed, self.cfg.start_frame_match)
-        elif self.cfg.init_sampling == "frame":
+        elif self.cfg.init_sampling == "frame" and self._frame_p is None:
             i = jax.random.randint(k_frame, (), 0, self._ref_frames)
+        elif self.cfg.init_sampling == "frame":
+            i = jax.random.choice(k_frame, self._ref_frames, p=self._frame_p)
         else:
             i = jax.random.choice(k_frame, self._ref_frames, p=self._init_p)
         qpos, qvel = self._ref_qpos[i], self._ref_qvel[i]
