@@ -207,7 +207,7 @@ def fall_contexts(paths: np.ndarray, fell: np.ndarray) -> dict:
         if len(seg) == 0:  # fell at frame 0: the start itself
             seg = np.zeros((1, 2))
         speed = np.linalg.norm(seg, axis=-1)
-        accel = np.abs(np.diff(speed)) * FPS if len(speed) > 1 else np.zeros(1)
+        accel = np.abs(np.diff(speed)) * FPS
         moving = speed > FALL_MOVING
         turn = 0.0
         if moving.sum() > 1:
@@ -362,6 +362,7 @@ def posture_samples(qpos: np.ndarray, ok: np.ndarray | None = None) -> np.ndarra
     FID only sees "different"; the library holds every clip and its mirror, so its signed means are ~0.
     Frames closer than POSTURE_HALF to a clip's ends, after a fall (`ok` False) or slower than
     GAIT_MIN_SPEED are left out."""
+    from chatdyn.pedestrian import features as Fe
     from chatdyn.pedestrian import humanoid as H
 
     rs, ls = 7 + H.JOINT_NAMES.index("right_shoulder_x"), 7 + H.JOINT_NAMES.index("left_shoulder_x")
@@ -371,8 +372,7 @@ def posture_samples(qpos: np.ndarray, ok: np.ndarray | None = None) -> np.ndarra
         if len(q) <= 2 * k:
             continue
         vel = (q[2 * k:, :2] - q[:-2 * k, :2]) / (2 * k / FPS)  # frames k .. T-k-1
-        w, x, y, z = (q[k:-k, 3 + j] for j in range(4))
-        yaw = np.arctan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))  # features.heading, in numpy
+        yaw = np.asarray(Fe.heading(q[k:-k, 3:7]), np.float64)
         speed = np.linalg.norm(vel, axis=-1)
         off = np.angle(np.exp(1j * (np.arctan2(vel[:, 1], vel[:, 0]) - yaw)))
         lateral = -np.sin(yaw) * vel[:, 0] + np.cos(yaw) * vel[:, 1]

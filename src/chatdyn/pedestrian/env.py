@@ -310,13 +310,12 @@ class PedestrianEnv:
             init_p = sampling_weights(library.clip_id, config.init_sampling)
         except ValueError as e:
             raise ValueError(f"init_sampling: {e}") from None
-        self._frame_p = None  # "frame" sampling: uniform over all frames (randint), unless capped below
         if config.init_max_speed > 0:
-            slow = np.linalg.norm(np.asarray(library.qvel)[:, :2], axis=-1) <= config.init_max_speed
+            slow = np.asarray(self._ref_speed) <= config.init_max_speed
             if not slow.any():
                 raise ValueError(f"init_max_speed {config.init_max_speed} m/s: no library frame is that slow")
-            init_p = np.where(slow, init_p, 0.0) / np.where(slow, init_p, 0.0).sum()
-            self._frame_p = jnp.asarray(slow / slow.sum(), jnp.float32)
+            init_p = np.where(slow, init_p, 0.0)
+            init_p = init_p / init_p.sum()
         self._init_p = jnp.asarray(init_p, jnp.float32)
         self.library = library
         self._data0 = mjx.make_data(self.model)
@@ -374,10 +373,8 @@ class PedestrianEnv:
         # (the executor's native starts repeat these draws)
         if path_speed is not None and self.cfg.start_frame_match > 0:
             i = start_frame_index(k_frame, self._ref_speed, path_speed, self.cfg.start_frame_match)
-        elif self.cfg.init_sampling == "frame" and self._frame_p is None:
-            i = jax.random.randint(k_frame, (), 0, self._ref_frames)
-        elif self.cfg.init_sampling == "frame":
-            i = jax.random.choice(k_frame, self._ref_frames, p=self._frame_p)
+        elif self.cfg.init_sampling == "frame" and self.cfg.init_max_speed <= 0:
+            i = jax.random.randint(k_frame, (), 0, self._ref_frames)  # uniform (as _init_p): the draws of old runs
         else:
             i = jax.random.choice(k_frame, self._ref_frames, p=self._init_p)
         qpos, qvel = self._ref_qpos[i], self._ref_qvel[i]
