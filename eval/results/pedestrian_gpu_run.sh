@@ -6,11 +6,11 @@
 #   The speed-consistent lineage (session 24; its checkpoint is the one the tree holds), every option every call:
 #   RESUME=1 CKPT_SRC=train/checkpoints/pedestrian_startspeed TRAIN_ARGS="--disc-replay 16 --env max_deviation=3.0
 #     --set expert_sampling=mixed --env init_sampling=clip --env path_start_speed=mixed --env hold_start_speed=true
-#     --env clip_time_scales=0.8,1.25" EVAL=1 ... 6.3
-#   (session 25 added the last two: frame starts' paths hold their start speed for a first segment, and the training
-#   library also plays every clip at 0.8x and 1.25x, which fills 1.8-2.8 m/s; iterations 1-899 had neither; session 26
-#   trained 900-2517 with them and shipped 1993, whose checkpoint the tree holds; next: add "--env init_max_speed=3.0"
-#   (no starts from the 1.25x runs at 4.4 m/s, which fell) and "--set mirror_weight=0.05", see pedestrian_runs.md)
+#     --env clip_time_scales=0.8,1.25 --env init_max_speed=3.0 --set mirror_weight=0.05" EVAL=1 ... 6.3
+#   (session 25 added hold_start_speed and clip_time_scales: frame starts' paths hold their start speed for a first
+#   segment, and the training library also plays every clip at 0.8x and 1.25x, which fills 1.8-2.8 m/s; iterations
+#   1-899 had neither; session 26 trained 900-1993 with them; session 27 added init_max_speed (no starts from the 1.25x
+#   runs at 4.4 m/s, which fell) and the mirror loss for 1994-3276 and shipped 2441, whose checkpoint the tree holds)
 #   Hierarchical control (two stages; each stage's $OUT/ckpt goes to its own train/checkpoints/ folder). The skill
 #   lineage of session 14 trains in CG 3 physics from a standing-pose PD offset, line search 2 since session 21; continue
 #   it with all of these options every call (a resumed run's config is --config full plus this call's options, not the
@@ -24,7 +24,7 @@
 #   Baselines: TRAIN_ARGS="--no-amp" (PPO without AMP); no TRAIN_ARGS = plain AMP with direct PD targets.
 #   Against discriminator dominance: add "--disc-replay 16" (AMP replay of past policy windows), and (session 25, not
 #   trained yet) "--set disc_loss=logistic": BCE and a softplus style reward that is not flat where D is sure.
-#   Against the lopsided run above 2 m/s (session 25, not trained yet): "--set mirror_weight=0.1" (symmetry loss).
+#   Against the lopsided run above 2 m/s: "--set mirror_weight=0.05" (symmetry loss; trained in session 27).
 #   Expert windows drawn per clip instead of per frame (runs as likely as the long walks): "--set expert_sampling=clip";
 #   reference-state starts the same way: "--env init_sampling=clip". "mixed" (either option) draws half of each.
 #   PD action space centred on a standing pose instead of the joint ranges' middles (new runs; session 10's lineage,

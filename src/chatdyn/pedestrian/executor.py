@@ -44,8 +44,9 @@ MIN_BATCH = 4
 INIT_CLIPS = ("motions/isaaclab_amp/humanoid_walk.npz",)  # reference starts: a walking pose
 # The start clips are also played at these speeds (motion.format.time_scaled): the walk at 0.8x gives start frames
 # at 0.82-1.47 m/s beside the recorded 1.35-1.84, which START_FRAME_MATCH picks by the path's start speed. Not
-# 1.25x (up to 2.3 m/s) nor the run: the shipped policy (1993) falls about a second after a start that fast
-# (session 26, 1024 held-out paths: 23 and 29 of the 126 starts at >= 2.5 m/s fell, against 3 from walking frames).
+# 1.25x (up to 2.3 m/s) nor the run: policies fall about a second after a start that fast (session 26, export 1993,
+# 1024 held-out paths: 23 and 29 of the 126 starts at >= 2.5 m/s fell, against 3 from walking frames; session 27,
+# the shipped 2441 with the run and the run at 0.8x added: 29 of 126 and 38 of 143 on two sets, against 1 and 7).
 INIT_TIME_SCALES = (0.8,)
 # m: the observed path waits while the humanoid is further than this behind it (EnvConfig.max_lead);
 # inside the 3 m at which the shipped policy's training episodes ended
@@ -64,11 +65,11 @@ REST_START_VEL_SCALE = 0.3
 # floor is 0.9 since the start frames are matched to the path's speed (START_FRAME_MATCH, session 26).
 START_VEL_SCALE = (0.9, 1.15)
 # m/s (EnvConfig.start_frame_match; 0 = off): draw the start frame among the start clips' frames within this of the
-# path's start speed (the nearest ones if none is), instead of any. With INIT_TIME_SCALES, the shipped policy 1993 on
+# path's start speed (the nearest ones if none is), instead of any. With INIT_TIME_SCALES, the export 1993 on
 # the 1024 held-out 10 s paths (C MuJoCo; pedestrian_runs.md, session 26): seed 0 E_f 0.127 -> 0.099 m, falls
 # 1.9 -> 1.6 %, FID 269 -> 262; seed 1 0.133 -> 0.115 m, falls 2.1 -> 2.4 %, FID 286 -> 310 (40 and 41 falls in
 # the 2048). Policies fall about a second after a running start drawn so (the run clip among INIT_CLIPS:
-# sessions 23, 24, 26), which is why the start clips stay a walk.
+# sessions 23, 24, 26, 27), which is why the start clips stay a walk.
 START_FRAME_MATCH = 0.3
 # control steps over which a path's end velocity is measured (0.2 s) for its continuation (extend_path)
 END_VELOCITY_FRAMES = 6
