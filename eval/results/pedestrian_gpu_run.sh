@@ -54,11 +54,15 @@ echo "train rc=$?"
 grep -v '^{' $OUT/train_stdout.log | tail -8
 head -c 600 $OUT/pedestrian_train_log.jsonl; echo; tail -n 1 $OUT/pedestrian_train_log.jsonl
 ls -la $OUT $OUT/ckpt
+# the device call ends at 600 s: give the eval and bench what is left (session 27's 7-minute call ran out in its eval)
+left() { echo $(( ${1} < 585 - SECONDS ? ${1} : 585 - SECONDS )); }
+if [ "${EVAL:-0}" = 1 ] && [ "$(left 150)" -lt 90 ]; then echo "eval skipped: $(left 150) s left of the call"; EVAL=0; fi
 if [ "${EVAL:-0}" = 1 ]; then
-  timeout 150 python3 eval/pedestrian_eval.py --weights $OUT/policy.msgpack --paths 64 --low-paths 32 --plan-paths 64 --seconds 10 \
+  timeout $(left 150) python3 eval/pedestrian_eval.py --weights $OUT/policy.msgpack --paths 64 --low-paths 32 --plan-paths 64 --seconds 10 \
     --out $OUT/pedestrian > $OUT/eval.log 2>&1; echo "eval rc=$?"; grep '^| ours' $OUT/pedestrian.md
 fi
+if [ "${BENCH:-0}" = 1 ] && [ "$(left 150)" -lt 90 ]; then echo "bench skipped: $(left 150) s left of the call"; BENCH=0; fi
 if [ "${BENCH:-0}" = 1 ]; then
-  timeout 150 python3 eval/bench_pedestrian.py --batches 8192 16384 --steps 60 --out $OUT > $OUT/bench.log 2>&1
+  timeout $(left 150) python3 eval/bench_pedestrian.py --batches 8192 16384 --steps 60 --out $OUT > $OUT/bench.log 2>&1
   echo "bench rc=$?"; tail -6 $OUT/bench.log
 fi
