@@ -34,6 +34,8 @@ Any weight file written by `train/train_pedestrian.py --export`, or a training c
   99th percentile). Rollout frames count until a path's first fall; the reference clips' feet are
   placed by MuJoCo forward kinematics of their poses, as a yardstick for sliding (kinematic clips
   hover over or dip into the floor by a few mm, so their penetration is no physics figure).
+* Intervals (intervals): 95 % intervals of E_f (bootstrap over paths) and of the fall rate (Wilson), since
+  a fall rate near the 2 % target on 1024 paths is a count of ~20.
 * E_f's budget (error_budget): the share of the summed frame error on fallen paths (a fallen body stays
   down while its path goes on) and in the first 3 s of upright paths that start at 2 m/s or faster (the
   executor starts from walking frames of at most 1.84 m/s, so these begin behind), the upright paths'
@@ -190,6 +192,21 @@ def error_budget(paths: np.ndarray, ef: np.ndarray, fell: np.ndarray) -> dict:
     fast = up & (v0 >= FAST_START)
     return {"fallen_share": float(ef[fell].sum()) / total, "fast_start_share": float(ef[fast, :n0].sum()) / total,
             "E_f_upright_after_start": mean(ef[up, n0:]), "start_s": n0 / FPS, "by_start_speed": rows}
+
+
+def intervals(ef_path: np.ndarray, fell: np.ndarray, seed: int = 0) -> dict:
+    """95 % intervals over the path set: E_f (the mean of per-path means, every path has the same frames) by a
+    BCa bootstrap over paths, the fall rate by Wilson's score interval. With ~1.5 % falls on 1024 paths the fall
+    rate alone spans about +-0.8 points, so a target at 2 % is judged by more than the point value."""
+    from scipy import stats
+
+    ef_path = np.asarray(ef_path, np.float64)
+    falls = stats.binomtest(int(np.sum(fell)), int(len(fell))).proportion_ci(0.95, method="wilson")
+    if len(ef_path) < 2:  # no spread to resample from
+        return {"E_f": None, "fall_rate": [float(falls.low), float(falls.high)]}
+    boot = stats.bootstrap((ef_path,), np.mean, confidence_level=0.95, n_resamples=2000, method="BCa",
+                           rng=np.random.default_rng(seed)).confidence_interval
+    return {"E_f": [float(boot.low), float(boot.high)], "fall_rate": [float(falls.low), float(falls.high)]}
 
 
 def fall_contexts(paths: np.ndarray, fell: np.ndarray) -> dict:
@@ -430,7 +447,8 @@ def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx") -> tupl
     return {"foot": foot, "gait": gait, "posture": posture, "fall_contexts": fall_contexts(paths, rec["fell"][:, :n]),
             "E_f": float(ef.mean()), "E_path": float(ep.mean()), "E_f_no_fall": float(ef[~fell].mean()) if (~fell).any()
             else float("nan"), "fall_rate": float(fell.mean()), "paths": int(len(paths)), "frames": int(n),
-            "finite": finite, "by_speed": by_speed(paths, ef, fell), "budget": error_budget(paths, ef, fell)}, feats
+            "finite": finite, "by_speed": by_speed(paths, ef, fell), "budget": error_budget(paths, ef, fell),
+            "ci95": intervals(ef.mean(axis=1), fell, seed)}, feats
 
 
 def realism(feats: np.ndarray, ref: np.ndarray) -> dict:
@@ -480,6 +498,15 @@ def markdown(result: dict) -> str:
                      f"{fmt(r['FID'], 2)} | {fmt(r['Div'], 2)} | {fmt(r['l-FID'], 2)} | {fmt(r['l-Div'], 2)} |")
     for name, ef in PAPER_EF.items():
         lines.append(f"| {name} | {ef:.3f} | | | | | | |")
+    ci_rows = [(n, r) for n, r in result["methods"].items() if r is not None and r.get("ci95")]
+    if ci_rows:
+        lines += ["", "95 % intervals over the held-out paths (see `intervals`: BCa bootstrap over paths for E_f, "
+                  "Wilson's score interval for the fall rate):", "",
+                  "| Method | E_f (m) | fall rate |", "|---|---|---|"]
+        for name, r in ci_rows:
+            e, (f0, f1) = r["ci95"]["E_f"], r["ci95"]["fall_rate"]
+            lines.append(f"| {name} | {f'{fmt(e[0])}-{fmt(e[1])}' if e else '—'} | "
+                         f"{fmt(100 * f0, 1)}-{fmt(100 * f1, 1)} % |")
     if result.get("plan_paths"):
         lines += ["", f"Planner's pedestrian paths: {result['plan_paths']} trajectories of offline plans of the planner "
                   "evaluation's instructions (eval/plan_*.json), cut or held to the same length:", "",

@@ -158,6 +158,8 @@ def test_pedestrian_eval_tiny(tiny_policy, tmp_path):
     md = out.with_suffix(".md").read_text()
     assert "| Method | E_f (m)" in md and "not trained" in md and "by their mean speed" in md
     assert "Where E_f comes from" in md and "| start 1-2 m/s |" in md and "Planner's pedestrian paths: 3" in md
+    lo, hi = ours["ci95"]["E_f"]
+    assert lo <= ours["E_f"] + 1e-9 and ours["E_f"] <= hi + 1e-9 and "95 % intervals" in md
 
 
 def test_eval_metrics_on_known_inputs():
@@ -236,6 +238,27 @@ def test_gait_and_feature_groups_on_known_motion():
     moved[:, 30:] += 1.0  # only the acceleration features differ
     g = pe.realism_by_group(moved, ref)
     assert g["kinetic_h"] < 1e-6 and g["kinetic_v"] < 1e-6 and g["acceleration"] == pytest.approx(15.0, rel=0.05)
+
+
+def test_intervals_cover_the_mean_and_widen_with_fewer_paths():
+    import pedestrian_eval as pe
+
+    rng = np.random.default_rng(3)
+    ef = rng.gamma(2.0, 0.05, size=1024)  # per-path E_f, mean 0.1
+    fell = np.zeros(1024, bool)
+    fell[:16] = True  # 1.6 %
+    ci = pe.intervals(ef, fell)
+    lo, hi = ci["E_f"]
+    assert lo < ef.mean() < hi and hi - lo < 0.02
+    # Wilson's interval for 16 of 1024: about 0.99-2.5 %, so a 2 % target sits inside it
+    f0, f1 = ci["fall_rate"]
+    assert 0.008 < f0 < 0.0125 and 0.022 < f1 < 0.028
+    small = pe.intervals(ef[::16], fell[::16])  # 64 paths, 1 fall: the same rate, wider intervals
+    assert small["E_f"][1] - small["E_f"][0] > hi - lo and small["fall_rate"][1] - small["fall_rate"][0] > f1 - f0
+    # no falls: the lower bound is 0, the upper one not
+    none = pe.intervals(ef, np.zeros(1024, bool))["fall_rate"]
+    assert none[0] == pytest.approx(0.0, abs=1e-12) and 0 < none[1] < 0.005
+    assert pe.intervals(ef[:1], fell[:1])["E_f"] is None  # one path: nothing to resample
 
 
 def test_posture_reads_a_turned_pelvis_and_the_shoulders():
