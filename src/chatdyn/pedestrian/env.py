@@ -112,8 +112,8 @@ class EnvConfig:
     clip_time_scales: tuple[float, ...] = ()
     # Training (0 = off): reference-state starts only from library frames whose root speed is at most this (m/s).
     # With clip_time_scales 1.25 the runs start at 4.4 m/s, beyond max_speed; with hold_start_speed their paths hold
-    # that speed, and the shipped policy fell from 67-89 % of such starts within 1.8 s (session 26 probe), a quarter
-    # of the "frame" starts spent on speeds no path asks for.
+    # that speed, and the export 1993 (shipped then) fell from 67-89 % of such starts within 1.8 s (session 26
+    # probe), a quarter of the "frame" starts spent on speeds no path asks for.
     init_max_speed: float = 0.0
 
 
