@@ -426,18 +426,33 @@ def realism_by_group(feats: np.ndarray, ref: np.ndarray) -> dict:
     return {name: frechet_distance(g[:, sl], r[:, sl]) for name, sl in FEATURE_GROUPS.items()}
 
 
-def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx") -> tuple[dict, np.ndarray]:
-    """Metrics of one policy on one path set, and its kinetic feature windows."""
+def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx", retries: int = 0) -> tuple[dict, np.ndarray]:
+    """Metrics of one policy on one path set (one simulation per path), and its kinetic feature windows;
+    with retries > 0 also "retried": the figures of what the executor returns when each fallen path is
+    simulated again up to `retries` times (executor.retry_falls)."""
     import jax
 
     from chatdyn.pedestrian import executor
 
-    rec = executor.rollout(policy, list(paths), jax.random.PRNGKey(seed), backend=backend)
+    key = jax.random.PRNGKey(seed)
+    rec = executor.rollout(policy, list(paths), key, backend=backend)
     n = paths.shape[1]
     root = rec["xpos"][:, :n, 0, :2]
     ef = np.linalg.norm(root - paths, axis=-1)
     ep = np.stack([path_distance(r, p) for r, p in zip(root, paths)])
     fell = rec["fell"][:, :n].any(axis=1)
+    retried = None
+    if retries > 0:
+        rec2, kept = executor.retry_falls(policy, list(paths), key, rec, retries, backend=backend)
+        ef2, ep2, fell2 = ef.mean(axis=1), ep.mean(axis=1), fell.copy()
+        for i in np.flatnonzero(kept):
+            r2 = rec2["xpos"][i, :n, 0, :2]
+            ef2[i], ep2[i] = np.linalg.norm(r2 - paths[i], axis=-1).mean(), path_distance(r2, paths[i]).mean()
+            fell2[i] = bool(rec2["fell"][i, :n].any())
+        retried = {"retries": retries, "first_falls": int(fell.sum()), "upright_on_retry": int((kept > 0).sum()),
+                   "E_f": float(ef2.mean()), "E_path": float(ep2.mean()), "fall_rate": float(fell2.mean()),
+                   "E_f_no_fall": float(ef2[~fell2].mean()) if (~fell2).any() else float("nan"),
+                   "ci95": intervals(ef2, fell2, seed)}
     feats = np.asarray([kinetic_features(w) for bp in rec["xpos"][:, :n] for w in windows(bp)])
     finite = bool(np.isfinite(rec["xpos"]).all())
     upright = ~np.logical_or.accumulate(rec["fell"][:, :n], axis=1)  # frames before a path's first fall
@@ -448,7 +463,7 @@ def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx") -> tupl
             "E_f": float(ef.mean()), "E_path": float(ep.mean()), "E_f_no_fall": float(ef[~fell].mean()) if (~fell).any()
             else float("nan"), "fall_rate": float(fell.mean()), "paths": int(len(paths)), "frames": int(n),
             "finite": finite, "by_speed": by_speed(paths, ef, fell), "budget": error_budget(paths, ef, fell),
-            "ci95": intervals(ef.mean(axis=1), fell, seed)}, feats
+            "ci95": intervals(ef.mean(axis=1), fell, seed), **({"retried": retried} if retried else {})}, feats
 
 
 def realism(feats: np.ndarray, ref: np.ndarray) -> dict:
@@ -507,6 +522,21 @@ def markdown(result: dict) -> str:
             e, (f0, f1) = r["ci95"]["E_f"], r["ci95"]["fall_rate"]
             lines.append(f"| {name} | {f'{fmt(e[0])}-{fmt(e[1])}' if e else '—'} | "
                          f"{fmt(100 * f0, 1)}-{fmt(100 * f1, 1)} % |")
+    retried = [(n, r) for n, r in result["methods"].items() if r is not None and r.get("retried")]
+    if retried:
+        lines += ["", "The executor's figures (what `track_pedestrians` returns): a pedestrian that fell is simulated "
+                  "again from another start draw, up to the given number of times, and the first try that stays "
+                  "upright replaces the fall (executor.retry_falls; each kept result is one whole rollout). The rows "
+                  "above are one simulation per path:", "",
+                  "| Method | paths | retries | falls first / upright on retry | E_f (m) ↓ | E_path (m) ↓ | fall rate ↓ | "
+                  "E_f 95 % | fall rate 95 % |", "|---|---|---|---|---|---|---|---|---|"]
+        for name, r in retried:
+            for label, x in (("held-out", r["retried"]), ("planner", (r.get("planner") or {}).get("retried"))):
+                if x:
+                    e, (f0, f1) = x["ci95"]["E_f"], x["ci95"]["fall_rate"]
+                    lines.append(f"| {name} | {label} | {x['retries']} | {x['first_falls']} / {x['upright_on_retry']} | "
+                                 f"{fmt(x['E_f'])} | {fmt(x['E_path'])} | {fmt(100 * x['fall_rate'], 1)} % | "
+                                 f"{f'{fmt(e[0])}-{fmt(e[1])}' if e else '—'} | {fmt(100 * f0, 1)}-{fmt(100 * f1, 1)} % |")
     if result.get("plan_paths"):
         lines += ["", f"Planner's pedestrian paths: {result['plan_paths']} trajectories of offline plans of the planner "
                   "evaluation's instructions (eval/plan_*.json), cut or held to the same length:", "",
@@ -604,6 +634,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--backend", choices=["mjx", "native"], default="mjx",
                     help="physics of the rollouts: mjx (what the policy was trained in; default) or native C MuJoCo")
+    ap.add_argument("--retries", type=int, default=None,
+                    help="ours also as the executor returns it, a fallen path simulated again up to this many times "
+                         "(default: the executor's RETRIES; 0: one simulation per path only)")
     ap.add_argument("--out", type=Path, default=Path("eval/results/pedestrian"), help="writes OUT.json and OUT.md")
     args = ap.parse_args(argv)
     import jax
@@ -638,18 +671,20 @@ def main(argv=None) -> int:
             result["methods"][name] = None
             continue
         policy = executor.load_policy(w)
-        r, feats = evaluate(policy, paths, args.seed, args.backend)
+        tries = (executor.RETRIES if args.retries is None else args.retries) if name == "ours (PPO + AMP)" else 0
+        r, feats = evaluate(policy, paths, args.seed, args.backend, tries)
         r_low, feats_low = evaluate(policy, low, args.seed + 1, args.backend)
         r.update(realism(feats, ref))
         lo = realism(feats_low, ref_low) if len(ref_low) > 1 else {"FID": float("nan"), "Div": float("nan")}
         control = ("hierarchical: latent %d-D over a pretrained low level" % policy.low.latent_dim
                    if policy.low is not None else "direct PD targets")
         if planned is not None:
-            r["planner"] = evaluate(policy, planned, args.seed + 2, args.backend)[0]
+            r["planner"] = evaluate(policy, planned, args.seed + 2, args.backend, tries)[0]
         r.update({"l-FID": lo["FID"], "l-Div": lo["Div"], "low": r_low, "weights": str(w), "control": control,
                   "meta": {k: policy.meta.get(k) for k in ("command", "iteration", "device") if k in policy.meta}})
         result["methods"][name] = r
-        print(name, json.dumps({k: v for k, v in r.items() if k not in ("low", "meta", "planner", "fall_contexts")}),
+        print(name, json.dumps({k: v for k, v in r.items() if k not in ("low", "meta", "planner", "fall_contexts",
+                                                                          "retried")}),
               flush=True)
     ours = result["methods"]["ours (PPO + AMP)"]
     if result["methods"]["AMP, direct PD"] is None and ours["control"] == "direct PD targets":

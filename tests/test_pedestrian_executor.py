@@ -127,6 +127,66 @@ def test_track_pedestrians_batched_rollout(tiny_policy, backend):
     assert "body_pos" in d["actors"][0] and "frames" in d["actors"][0] and "trajectory" in d["actors"][0]
 
 
+def test_retry_falls_picks_by_per_path_try_keys(monkeypatch):
+    from chatdyn.pedestrian import executor
+
+    def fake_rollout(policy, paths, key, devices=None, backend="auto", n_frames=None, min_batch=4):
+        keys = np.asarray(key)
+        keys = np.asarray(jax.random.split(keys, len(paths))) if keys.shape == (2,) else keys
+        fell = np.zeros((len(paths), n_frames or 64), bool)
+        fell[:, -1] = keys[:, 1] % 2 == 0  # a key's own coin says whether its simulation falls
+        return {"tag": keys[:, 1].astype(np.int64), "fell": fell}
+
+    monkeypatch.setattr(executor, "rollout", fake_rollout)
+    paths, key = [np.zeros((40, 2))] * 16, jax.random.PRNGKey(3)
+    rec = fake_rollout(None, paths, key)
+    out, kept = executor.retry_falls(None, paths, key, rec, retries=2)
+    first = rec["fell"].any(axis=1)
+    tries = [np.asarray(jax.random.split(jax.random.fold_in(key, t), 16))[:, 1] for t in (1, 2)]
+    for i in range(16):
+        upright = [not first[i]] + [tries[t][i] % 2 == 1 for t in (0, 1)]
+        want = upright.index(True) if any(upright) else 0
+        assert kept[i] == want and out["tag"][i] == (rec["tag"][i] if want == 0 else tries[want - 1][i])
+        assert out["fell"][i].any() == (not any(upright))
+    assert (kept == 1).any() and (kept == 2).any() and (first & (kept == 0)).any()  # every case occurs
+
+
+@pytest.mark.skipif(not HAVE_DATA, reason="shared motion data not present")
+def test_retry_falls_keeps_the_first_upright_try(tiny_policy):
+    from chatdyn.pedestrian import executor
+
+    policy, _ = tiny_policy
+    t = np.arange(50)[:, None] / 30.0
+    paths = [np.hstack([v * t, 0 * t]) for v in (0.0, 0.5, 1.0, 1.5, 2.0, 2.5)]
+    key = jax.random.PRNGKey(3)
+    rec = executor.rollout(policy, paths, key, backend="native")
+    fell = rec["fell"].any(axis=1)
+    assert fell.any()  # an untrained policy falls: there is something to retry
+    same, kept0 = executor.retry_falls(policy, paths, key, rec, retries=0, backend="native")
+    assert same is rec and not kept0.any()
+    out, kept = executor.retry_falls(policy, paths, key, rec, retries=2, backend="native")
+    assert not kept[~fell].any()
+    for k in rec:  # an upright first try is left alone
+        np.testing.assert_array_equal(out[k][~fell], rec[k][~fell])
+    # each fallen path's tries, one at a time: try t draws with split(fold_in(key, t), N)[i] whatever else fell
+    for i in np.flatnonzero(fell):
+        tries = [executor.rollout(policy, [paths[i]], np.asarray(jax.random.split(jax.random.fold_in(key, t),
+                                                                                   len(paths)))[i:i + 1],
+                                  backend="native", n_frames=rec["fell"].shape[1]) for t in (1, 2)]
+        upright = [not r["fell"].any() for r in tries]
+        want = 1 + upright.index(True) if any(upright) else 0
+        assert kept[i] == want
+        ref = tries[want - 1] if want else {k: v[i:i + 1] for k, v in rec.items()}
+        for k in rec:
+            np.testing.assert_allclose(out[k][i], ref[k][0], atol=1e-5)
+    with pytest.raises(ChatDynError, match="retries must be >= 0"):
+        executor.retry_falls(policy, paths, key, rec, retries=-1, backend="native")
+    with pytest.raises(ChatDynError, match="n_frames 32 must be a multiple of 64"):
+        executor.rollout(policy, paths, key, backend="native", n_frames=32)
+    with pytest.raises(ChatDynError, match="key must be one PRNG key or 6 of them"):
+        executor.rollout(policy, paths, np.zeros((3, 2), np.uint32), backend="native")
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not HAVE_DATA, reason="shared motion data not present")
 def test_pedestrian_eval_tiny(tiny_policy, tmp_path):
@@ -160,6 +220,12 @@ def test_pedestrian_eval_tiny(tiny_policy, tmp_path):
     assert "Where E_f comes from" in md and "| start 1-2 m/s |" in md and "Planner's pedestrian paths: 3" in md
     lo, hi = ours["ci95"]["E_f"]
     assert lo <= ours["E_f"] + 1e-9 and ours["E_f"] <= hi + 1e-9 and "95 % intervals" in md
+    # the executor's figures: fallen paths simulated again (executor.RETRIES times by default)
+    again = ours["retried"]
+    assert again["retries"] == 2 and again["first_falls"] == round(2 * ours["fall_rate"])
+    assert again["fall_rate"] <= ours["fall_rate"] and again["upright_on_retry"] <= again["first_falls"]
+    assert again["fall_rate"] == pytest.approx((again["first_falls"] - again["upright_on_retry"]) / 2)
+    assert "retried" in planned and "The executor's figures" in md
 
 
 def test_eval_metrics_on_known_inputs():

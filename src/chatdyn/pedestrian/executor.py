@@ -71,6 +71,13 @@ START_VEL_SCALE = (0.9, 1.15)
 # the 2048). Policies fall about a second after a running start drawn so (the run clip among INIT_CLIPS:
 # sessions 23, 24, 26, 27), which is why the start clips stay a walk.
 START_FRAME_MATCH = 0.3
+# A pedestrian that fell is simulated again from this many fresh start draws (another start frame among
+# START_FRAME_MATCH's, its own key per try; retry_falls), and the first try that stays upright replaces the fall.
+# Every kept result is one whole physics rollout from frame 0: nothing is spliced. The shipped 2441 on the
+# held-out 10 s paths (C MuJoCo, pedestrian_runs.md, session 28): seed 0 falls 12 -> 3 -> 2 of 1024 with 1 and 2
+# retries (E_f 0.089 -> 0.078 -> 0.075 m), seed 1 18 -> 8 -> 5 (0.110 -> 0.094 -> 0.086); a third retry
+# kept 0 and 1 more.
+RETRIES = 2
 # control steps over which a path's end velocity is measured (0.2 s) for its continuation (extend_path)
 END_VELOCITY_FRAMES = 6
 
@@ -257,7 +264,8 @@ def _check_policy(policy: Policy, env) -> None:
         raise ChatDynError(f"pedestrian policy maps {n_in} -> {n_out}, the env needs {env.obs_size} -> "
                            f"{want_out} (trained with another EnvConfig?)")
     if policy.low is not None and policy.low.action_size != env.action_size:
-        raise ChatDynError(f"pedestrian low level acts on {policy.low.action_size} joints, the env has {env.action_size}")
+        raise ChatDynError(f"pedestrian low level acts on {policy.low.action_size} joints, "
+                           f"the env has {env.action_size}")
 
 
 BACKENDS = ("auto", "mjx", "native")
@@ -286,33 +294,85 @@ def extend_path(path: np.ndarray, length: int) -> np.ndarray:
     return np.concatenate([path, tail])
 
 
+def _frames_for(paths: list[np.ndarray]) -> int:
+    return int(np.ceil(max(p.shape[0] for p in paths) / FRAME_MULTIPLE) * FRAME_MULTIPLE)
+
+
+def _batch_for(n_paths: int, n_devices: int, min_batch: int = MIN_BATCH) -> int:
+    return par.padded_size(max(min_batch, 1 << (n_paths - 1).bit_length()), n_devices)
+
+
 def rollout(policy: Policy, paths: list[np.ndarray], key: jax.Array, devices: int | None = None,
-            backend: str = "auto") -> dict:
+            backend: str = "auto", n_frames: int | None = None, min_batch: int = MIN_BATCH) -> dict:
     """Roll the policy out along xy paths sampled at 30 Hz (each (L_i, 2)).
 
-    Returns arrays of shape (N, n_frames, ...) with n_frames the padded length: qpos, qvel, xpos (15
-    bodies), xquat (wxyz) and fell; frame 0 is the start state. backend: see `backend_for`."""
+    `key` is one PRNG key, split into one per path, or (N, 2) keys, one per path. Returns arrays of shape
+    (N, n_frames, ...) with n_frames the padded length (or the given one, at least it): qpos, qvel, xpos
+    (15 bodies), xquat (wxyz) and fell; frame 0 is the start state. backend: see `backend_for`; the MJX
+    batch is padded to a power of two >= min_batch (a larger min_batch reuses a compiled batch shape)."""
     paths = [np.asarray(p, np.float32) for p in paths]
     for i, p in enumerate(paths):
         if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 2 or not np.isfinite(p).all():
             raise PlanError(f"pedestrian path {i}: expected finite (L >= 2, 2) xy points at 30 Hz, got {p.shape}")
-    n_frames = int(np.ceil(max(p.shape[0] for p in paths) / FRAME_MULTIPLE) * FRAME_MULTIPLE)
+    need = _frames_for(paths)
+    if n_frames is not None and (n_frames < need or n_frames % FRAME_MULTIPLE):
+        raise ChatDynError(f"pedestrian rollout: n_frames {n_frames} must be a multiple of {FRAME_MULTIPLE} >= {need}")
+    n_frames = n_frames or need
+    keys = np.asarray(key)
+    if keys.shape not in ((2,), (len(paths), 2)):
+        raise ChatDynError(f"pedestrian rollout: key must be one PRNG key or {len(paths)} of them, got {keys.shape}")
     devs = tuple(par.devices(devices))
     if backend_for(backend, devs) == "native":
         from chatdyn.pedestrian.native import native_env, rollout_native  # lazy: native imports this module
 
         L = native_env(rollout_env_config(policy.env_config, n_frames)).path_len
         padded = np.stack([extend_path(p, L) for p in paths])
-        return rollout_native(policy, padded, n_frames, key)
+        return rollout_native(policy, padded, n_frames, keys)
     env, run = _rollout_fn(policy.env_config, policy.hidden, n_frames, devs, policy.low_key)
     _check_policy(policy, env)
-    n = par.padded_size(max(MIN_BATCH, 1 << (len(paths) - 1).bit_length()), len(devs))
+    n = _batch_for(len(paths), len(devs), min_batch)
     padded = [extend_path(p, env.path_len) for p in paths]
     padded += [padded[0]] * (n - len(paths))
+    if keys.ndim == 1:
+        keys = np.asarray(jax.random.split(keys, n))
+    else:  # pad rows are copies of the first path and key
+        keys = np.concatenate([keys, np.repeat(keys[:1], n - len(paths), axis=0)])
     mesh = par.make_mesh(list(devs))
-    out = run(*par.replicate((policy.tree(), policy.obs_stats), mesh),
-              *par.shard((np.stack(padded), np.asarray(jax.random.split(key, n))), mesh))
+    out = run(*par.replicate((policy.tree(), policy.obs_stats), mesh), *par.shard((np.stack(padded), keys), mesh))
     return {k: np.asarray(v)[: len(paths)] for k, v in par.to_host(out).items()}
+
+
+def retry_falls(policy: Policy, paths: list[np.ndarray], key: jax.Array, rec: dict, retries: int = RETRIES,
+                devices: int | None = None, backend: str = "auto") -> tuple[dict, np.ndarray]:
+    """`rec` (rollout(policy, paths, key, ...)) with each fallen pedestrian's rows replaced by its first
+    upright retry (see RETRIES). All tries of all fallen pedestrians run as one batch; on MJX it is padded to
+    the first rollout's batch when it fits, so no new shape compiles. Try t of path i draws with
+    split(fold_in(key, t), N)[i], so the result does not depend on which other paths fell. Returns the new
+    arrays and the kept try per path (0 = the first rollout; a path whose every try fell keeps try 0)."""
+    if retries < 0:
+        raise ChatDynError(f"pedestrian retries must be >= 0, got {retries}")
+    fell = np.asarray(rec["fell"]).any(axis=1)
+    kept = np.zeros(len(paths), np.int32)
+    idx = np.flatnonzero(fell)
+    if retries == 0 or not len(idx):
+        return rec, kept
+    if np.asarray(key).shape != (2,):
+        raise ChatDynError("pedestrian retries need the rollout's single PRNG key")
+    tries = np.repeat(np.arange(1, retries + 1), len(idx))  # try-major: all first retries, then all second
+    who = np.tile(idx, retries)
+    keys = np.concatenate([np.asarray(jax.random.split(jax.random.fold_in(key, t), len(paths)))[idx]
+                           for t in range(1, retries + 1)])
+    devs = tuple(par.devices(devices))
+    again = rollout(policy, [paths[i] for i in who], keys, devices, backend, n_frames=rec["fell"].shape[1],
+                    min_batch=_batch_for(len(paths), len(devs)))
+    upright = ~np.asarray(again["fell"]).any(axis=1)
+    out = {k: np.array(v) for k, v in rec.items()}
+    for j in range(len(who) - 1, -1, -1):  # backwards, so the earliest upright try is written last
+        if upright[j]:
+            for k in out:
+                out[k][who[j]] = again[k][j]
+            kept[who[j]] = tries[j]
+    return out, kept
 
 
 def resample_30hz(t: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -324,12 +384,14 @@ def resample_30hz(t: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarr
 
 def track_pedestrians(plans: list[ScenePlan], params=None, key: jax.Array | None = None,
                       weights: str | Path | None = None, devices: int | None = None,
-                      backend: str = "auto", timings: dict | None = None) -> list[ScenePlan]:
+                      backend: str = "auto", timings: dict | None = None, retries: int = RETRIES) -> list[ScenePlan]:
     """Execute every pedestrian of every plan in one batched rollout; returns new plans (inputs
     untouched). The batch is split over `devices` (a count; None = all visible). backend: 'auto'
     (C MuJoCo on CPU, MJX on accelerators), 'mjx' or 'native'. Frames and body arrays are numpy
     float64 arrays rounded to 0.1 mm (Python lists of ~80 k floats per pedestrian cost more than the
-    GPU rollout for a thousand scenes); `timings` (a dict) gets "rollout" and "unpack" seconds."""
+    GPU rollout for a thousand scenes); `timings` (a dict) gets "rollout" and "unpack" seconds. A pedestrian
+    that fell is simulated again up to `retries` times (retry_falls); extra["executor"] gets "try" (the kept
+    simulation, 0 = the first) and "fell" (whether the kept one fell)."""
     out = [copy.deepcopy(p) for p in plans]
     jobs = [(pi, a) for pi, p in enumerate(out) for a in p.actors if a.kind == "pedestrian"]
     if not jobs:
@@ -352,6 +414,7 @@ def track_pedestrians(plans: list[ScenePlan], params=None, key: jax.Array | None
     used = backend_for(backend, devs)
     t0 = time.perf_counter()
     rec = rollout(policy, paths, key, devices, used)
+    rec, kept = retry_falls(policy, paths, key, rec, retries, devices, used)
     t1 = time.perf_counter()
     r4 = lambda x: np.round(np.asarray(x, np.float64), 4)  # noqa: E731
     headings = np.asarray(Fe.heading(jnp.asarray(rec["xquat"][:, :, 0])))  # pelvis yaw, all at once
@@ -364,12 +427,13 @@ def track_pedestrians(plans: list[ScenePlan], params=None, key: jax.Array | None
         err = float(np.mean(np.linalg.norm(xpos[:, 0, :2] - paths[j], axis=1)))
         a.extra = {**a.extra, "bodies": list(H.BODY_NAMES), "body_pos": r4(xpos), "body_rot": r4(xquat),
                    "joints": list(H.JOINT_NAMES), "joint_angles": r4(qpos[:, 7:]),
-                   "executor": {"kind": "pedestrian", "fps": FPS, "physics": "mujoco" if used == "native" else "mjx", "fell": bool(rec["fell"][j, :m].any()),
+                   "executor": {"kind": "pedestrian", "fps": FPS, "physics": "mujoco" if used == "native" else "mjx",
+                                "fell": bool(rec["fell"][j, :m].any()), "try": int(kept[j]),
                                 "mean_follow_err": round(err, 4)}}
     if timings is not None:
         timings.update(rollout=t1 - t0, unpack=time.perf_counter() - t1)
     return out
 
 
-__all__ = ["BACKENDS", "backend_for", "extend_path", "Policy", "WEIGHTS", "load_policy", "as_policy", "hidden_sizes", "rollout", "rollout_env_config",
-           "resample_30hz", "track_pedestrians"]
+__all__ = ["BACKENDS", "backend_for", "extend_path", "Policy", "WEIGHTS", "load_policy", "as_policy", "hidden_sizes",
+           "rollout", "rollout_env_config", "resample_30hz", "retry_falls", "RETRIES", "track_pedestrians"]

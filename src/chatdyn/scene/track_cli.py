@@ -52,7 +52,10 @@ def run(args: argparse.Namespace) -> int:
                   f"speed error {e['mean_vel_err']:.3f} m/s")
         elif a.kind == "pedestrian":
             done = a.extra.get("executed", a.frames is not None and "body_pos" in a.extra)
-            print(f"{a.id}: " + (f"{len(a.frames['t'])} frames at 30 Hz" if done else "not executed"))
+            e = a.extra.get("executor", {})
+            how = "".join([f", mean following error {e['mean_follow_err']:.3f} m" if "mean_follow_err" in e else "",
+                           ", fell" if e.get("fell") else "", f", upright on retry {e['try']}" if e.get("try") else ""])
+            print(f"{a.id}: " + (f"{len(a.frames['t'])} frames at 30 Hz{how}" if done else "not executed"))
     for note in tracked.notes:
         print(f"note: {note}")
     print(f"wrote {args.out}")
