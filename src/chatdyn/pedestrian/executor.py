@@ -78,6 +78,10 @@ START_FRAME_MATCH = 0.3
 # retries (E_f 0.089 -> 0.078 -> 0.075 m), seed 1 18 -> 8 -> 5 (0.110 -> 0.094 -> 0.086); a third retry
 # kept 0 and 1 more.
 RETRIES = 2
+# An MJX retry batch up to this size is padded to the first rollout's batch, so it reuses that compiled shape (a GPU
+# rollout this small costs its steps' latency, not its width); a larger first batch gets a retry batch of its own
+# power of two, one more compile rather than twice the work.
+RETRY_SHARED_BATCH = 1024
 # control steps over which a path's end velocity is measured (0.2 s) for its continuation (extend_path)
 END_VELOCITY_FRAMES = 6
 
@@ -348,7 +352,8 @@ def retry_falls(policy: Policy, paths: list[np.ndarray], key: jax.Array, rec: di
     upright retry (see RETRIES). All tries of all fallen pedestrians run as one batch; on MJX it is padded to
     the first rollout's batch when it fits, so no new shape compiles. Try t of path i draws with
     split(fold_in(key, t), N)[i], so the result does not depend on which other paths fell. Returns the new
-    arrays and the kept try per path (0 = the first rollout; a path whose every try fell keeps try 0)."""
+    arrays and the kept try per path (0 = the first rollout; a path whose every try fell keeps try 0). On MJX
+    the retry batch shares the first rollout's compiled shape while that is <= RETRY_SHARED_BATCH."""
     if retries < 0:
         raise ChatDynError(f"pedestrian retries must be >= 0, got {retries}")
     fell = np.asarray(rec["fell"]).any(axis=1)
@@ -362,9 +367,9 @@ def retry_falls(policy: Policy, paths: list[np.ndarray], key: jax.Array, rec: di
     who = np.tile(idx, retries)
     keys = np.concatenate([np.asarray(jax.random.split(jax.random.fold_in(key, t), len(paths)))[idx]
                            for t in range(1, retries + 1)])
-    devs = tuple(par.devices(devices))
+    first_batch = _batch_for(len(paths), len(tuple(par.devices(devices))))
     again = rollout(policy, [paths[i] for i in who], keys, devices, backend, n_frames=rec["fell"].shape[1],
-                    min_batch=_batch_for(len(paths), len(devs)))
+                    min_batch=first_batch if first_batch <= RETRY_SHARED_BATCH else MIN_BATCH)
     upright = ~np.asarray(again["fell"]).any(axis=1)
     out = {k: np.array(v) for k, v in rec.items()}
     for j in range(len(who) - 1, -1, -1):  # backwards, so the earliest upright try is written last
@@ -436,4 +441,5 @@ def track_pedestrians(plans: list[ScenePlan], params=None, key: jax.Array | None
 
 
 __all__ = ["BACKENDS", "backend_for", "extend_path", "Policy", "WEIGHTS", "load_policy", "as_policy", "hidden_sizes",
-           "rollout", "rollout_env_config", "resample_30hz", "retry_falls", "RETRIES", "track_pedestrians"]
+           "rollout", "rollout_env_config", "resample_30hz", "retry_falls", "RETRIES", "RETRY_SHARED_BATCH",
+           "track_pedestrians"]
