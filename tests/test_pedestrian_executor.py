@@ -187,6 +187,20 @@ def test_retry_falls_keeps_the_first_upright_try(tiny_policy):
         executor.rollout(policy, paths, np.zeros((3, 2), np.uint32), backend="native")
 
 
+@pytest.mark.skipif(not HAVE_DATA, reason="shared motion data not present")
+def test_bench_retries_tiny(tiny_policy, tmp_path):
+    import bench_retries
+
+    _, weights = tiny_policy
+    out = tmp_path / "retries.json"
+    assert bench_retries.main(["--weights", str(weights), "--sizes", "4", "--seconds", "2", "--backend", "native",
+                               "--out", str(out)]) == 0
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["paths"] == 4 and row["retry_tries"] == 2 * row["falls_first"] > 0  # an untrained policy falls
+    assert row["falls_after"] == row["falls_first"] - row["upright_on_retry"] >= 0
+    assert np.isfinite([row["E_f_first"], row["E_f_after"], row["rollout_warm_s"], row["retry_warm_s"]]).all()
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not HAVE_DATA, reason="shared motion data not present")
 def test_pedestrian_eval_tiny(tiny_policy, tmp_path):

@@ -22,8 +22,9 @@
 #   TRAIN_ARGS="--hierarchy high --low-level LOW --env pd_offset=pose --env solver=cg --env solver_iterations=3
 #     --env ls_iterations=2" EVAL=1 ... 8
 #   Baselines: TRAIN_ARGS="--no-amp" (PPO without AMP); no TRAIN_ARGS = plain AMP with direct PD targets.
-#   Against discriminator dominance: add "--disc-replay 16" (AMP replay of past policy windows), and (session 25, not
-#   trained yet) "--set disc_loss=logistic": BCE and a softplus style reward that is not flat where D is sure.
+#   Against discriminator dominance: add "--disc-replay 16" (AMP replay of past policy windows), and (session 25)
+#   "--set disc_loss=logistic": BCE and a softplus style reward that is not flat where D is sure (session 28's warm
+#   start of 2441 with it followed at twice the error: its reward's larger scale wants a lower --set w_amp).
 #   Against the lopsided run above 2 m/s: "--set mirror_weight=0.05" (symmetry loss; trained in session 27).
 #   Expert windows drawn per clip instead of per frame (runs as likely as the long walks): "--set expert_sampling=clip";
 #   reference-state starts the same way: "--env init_sampling=clip". "mixed" (either option) draws half of each.
