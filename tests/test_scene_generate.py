@@ -218,6 +218,26 @@ def test_executed_pedestrians_merge_on_one_clock(monkeypatch, tmp_path):
     assert "Xposition" in paths["bvh"]["a"].read_text()
 
 
+def test_fallen_pedestrians_are_noted_and_counted(monkeypatch):
+    import chatdyn.pedestrian.executor as P
+    from chatdyn.scene.generate import SceneResult
+
+    fake = _fake_track_pedestrians([])
+
+    def track(plans, params=None, key=None, weights=None, timings=None):
+        out = fake(plans)
+        for q in out:  # a fell in all its tries, b stayed up on its first retry, c on its first simulation
+            for a, rec in zip(q.actors, ({"fell": True, "try": 0}, {"fell": False, "try": 1}, {"fell": False, "try": 0})):
+                a.extra["executor"] = {"kind": "pedestrian", **rec}
+        return out
+
+    monkeypatch.setattr(P, "track_pedestrians", track, raising=False)
+    (scene,) = X.execute_plans([_plan([_ped("a", 0), _ped("b", 5), _ped("c", 10)])])
+    assert [n for n in scene.notes if X.FELL_NOTE in n] == [f"pedestrians a {X.FELL_NOTE}"]
+    summary = SceneResult(0, "three people walk", scene).summary()
+    assert summary["pedestrians_fallen"] == 1 and summary["pedestrians_retried"] == 1
+
+
 def test_pedestrian_executor_without_policy_is_noted(monkeypatch):
     import chatdyn.pedestrian.executor as P
 

@@ -52,6 +52,9 @@ CONTACT_MARGIN = 0.0  # m: executed tracks are tested for real contact, not the 
 # scene notes that say the same for a whole batch (`chatdyn generate` prints them once, not per scene)
 LABELS_NOTE = "behaviours and interactions are labels from the plan, not physically executed: "
 NOT_SIMULATED_NOTE = "were NOT physically simulated"
+# the executor re-simulated these falls (executor.RETRIES) and every try fell: the frames show the fall
+FELL_NOTE = ("fell in every simulation the pedestrian executor ran (the first and its retries); their frames show "
+             "the fall, and extra[\"executor\"][\"fell\"] is true")
 
 
 def is_batch_note(note: str) -> bool:
@@ -338,6 +341,9 @@ def execute_plans(plans: list[ScenePlan], *, device=None, vehicle_params=None, p
             if not_run:
                 scene.notes.append(f"pedestrians {', '.join(not_run)} {NOT_SIMULATED_NOTE} ({reason}); their "
                                    f"frames are the planned {VEHICLE_HZ:g} Hz path, marked \"executed\": false")
+            fallen = [s.actor_id for s in mine if scene.actor(s.actor_id).extra.get("executor", {}).get("fell")]
+            if fallen:
+                scene.notes.append(f"pedestrians {', '.join(fallen)} {FELL_NOTE}")
         labels = _labels(scene)
         if labels["behaviors"] or labels["interactions"]:
             scene.extra["labels"] = labels

@@ -74,6 +74,9 @@ class SceneResult:
         return {**out, "actors": len(actors), "vehicles": len(veh),
                 "vehicles_executed": sum(a.frames is not None for a in veh), "pedestrians": len(ped),
                 "pedestrians_executed": sum(a.frames is not None for a in ped),
+                # executor records: fell in every try / kept a retry (executor.retry_falls)
+                "pedestrians_fallen": sum(bool(a.extra.get("executor", {}).get("fell")) for a in ped),
+                "pedestrians_retried": sum(bool(a.extra.get("executor", {}).get("try")) for a in ped),
                 "labels_not_executed": [f"{k}: {v}" for k, v in (labels.get("behaviors") or {}).items()]
                 + [f"{it.get('type')} ({', '.join(map(str, it.get('actors') or []))})"
                    for it in labels.get("interactions") or []],

@@ -115,8 +115,10 @@ def summary_table(run, written: list[dict]):
             continue
         labels = _short(", ".join(s["labels_not_executed"]), 48) or "-"
         result = Path(w["dir"]).name if len(run.results) > 1 else "ok"
-        table.add_row(str(r.index), text, str(s["actors"]), f"{s['vehicles_executed']}/{s['vehicles']}",
-                      f"{s['pedestrians_executed']}/{s['pedestrians']}", labels, f"[green]{result}[/green]")
+        ped = f"{s['pedestrians_executed']}/{s['pedestrians']}" + (f", {s['pedestrians_fallen']} fell"
+                                                                    if s["pedestrians_fallen"] else "")
+        table.add_row(str(r.index), text, str(s["actors"]), f"{s['vehicles_executed']}/{s['vehicles']}", ped, labels,
+                      f"[green]{result}[/green]")
     return table
 
 
