@@ -33,20 +33,20 @@ def bench(policy, n: int, seconds: float, retries: int, backend: str, seed: int)
         t0 = time.perf_counter()
         rec = executor.rollout(policy, list(paths), key, backend=backend)
         times.append(time.perf_counter() - t0)
-    fell = rec["fell"].any(axis=1)
+    L = paths.shape[1]  # frames past the paths' end are padding: falls there do not count
+    fell = rec["fell"][:, :L].any(axis=1)
     retry_times = []
     for _ in range(2):
         t0 = time.perf_counter()
         out, kept = executor.retry_falls(policy, list(paths), key, rec, retries, backend=backend)
         retry_times.append(time.perf_counter() - t0)
-    L = paths.shape[1]
 
     def ef(r):
         return float(np.linalg.norm(r["xpos"][:, :L, 0, :2] - paths, axis=-1).mean())
 
     return {"paths": n, "rollout_cold_s": times[0], "rollout_warm_s": times[1], "retry_tries": int(fell.sum()) * retries,
             "retry_first_s": retry_times[0], "retry_warm_s": retry_times[1], "falls_first": int(fell.sum()),
-            "falls_after": int(out["fell"].any(axis=1).sum()), "upright_on_retry": int((kept > 0).sum()),
+            "falls_after": int(out["fell"][:, :L].any(axis=1).sum()), "upright_on_retry": int((kept > 0).sum()),
             "E_f_first": ef(rec), "E_f_after": ef(out)}
 
 

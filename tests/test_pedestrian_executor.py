@@ -134,20 +134,21 @@ def test_retry_falls_picks_by_per_path_try_keys(monkeypatch):
         keys = np.asarray(key)
         keys = np.asarray(jax.random.split(keys, len(paths))) if keys.shape == (2,) else keys
         fell = np.zeros((len(paths), n_frames or 64), bool)
-        fell[:, -1] = keys[:, 1] % 2 == 0  # a key's own coin says whether its simulation falls
+        fell[:, 30] = keys[:, 1] % 2 == 0  # a key's own coin says whether its simulation falls
+        fell[:, 50] = True  # and every one falls past the paths' 40 frames, which does not count
         return {"tag": keys[:, 1].astype(np.int64), "fell": fell}
 
     monkeypatch.setattr(executor, "rollout", fake_rollout)
     paths, key = [np.zeros((40, 2))] * 16, jax.random.PRNGKey(3)
     rec = fake_rollout(None, paths, key)
     out, kept = executor.retry_falls(None, paths, key, rec, retries=2)
-    first = rec["fell"].any(axis=1)
+    first = rec["fell"][:, :40].any(axis=1)
     tries = [np.asarray(jax.random.split(jax.random.fold_in(key, t), 16))[:, 1] for t in (1, 2)]
     for i in range(16):
         upright = [not first[i]] + [tries[t][i] % 2 == 1 for t in (0, 1)]
         want = upright.index(True) if any(upright) else 0
         assert kept[i] == want and out["tag"][i] == (rec["tag"][i] if want == 0 else tries[want - 1][i])
-        assert out["fell"][i].any() == (not any(upright))
+        assert out["fell"][i, :40].any() == (not any(upright))
     assert (kept == 1).any() and (kept == 2).any() and (first & (kept == 0)).any()  # every case occurs
 
 
@@ -160,7 +161,7 @@ def test_retry_falls_keeps_the_first_upright_try(tiny_policy):
     paths = [np.hstack([v * t, 0 * t]) for v in (0.0, 0.5, 1.0, 1.5, 2.0, 2.5)]
     key = jax.random.PRNGKey(3)
     rec = executor.rollout(policy, paths, key, backend="native")
-    fell = rec["fell"].any(axis=1)
+    fell = rec["fell"][:, :50].any(axis=1)  # within the paths: past them is padding
     assert fell.any()  # an untrained policy falls: there is something to retry
     same, kept0 = executor.retry_falls(policy, paths, key, rec, retries=0, backend="native")
     assert same is rec and not kept0.any()
@@ -173,7 +174,7 @@ def test_retry_falls_keeps_the_first_upright_try(tiny_policy):
         tries = [executor.rollout(policy, [paths[i]], np.asarray(jax.random.split(jax.random.fold_in(key, t),
                                                                                    len(paths)))[i:i + 1],
                                   backend="native", n_frames=rec["fell"].shape[1]) for t in (1, 2)]
-        upright = [not r["fell"].any() for r in tries]
+        upright = [not r["fell"][0, :50].any() for r in tries]
         want = 1 + upright.index(True) if any(upright) else 0
         assert kept[i] == want
         ref = tries[want - 1] if want else {k: v[i:i + 1] for k, v in rec.items()}

@@ -349,14 +349,16 @@ def rollout(policy: Policy, paths: list[np.ndarray], key: jax.Array, devices: in
 def retry_falls(policy: Policy, paths: list[np.ndarray], key: jax.Array, rec: dict, retries: int = RETRIES,
                 devices: int | None = None, backend: str = "auto") -> tuple[dict, np.ndarray]:
     """`rec` (rollout(policy, paths, key, ...)) with each fallen pedestrian's rows replaced by its first
-    upright retry (see RETRIES). All tries of all fallen pedestrians run as one batch; on MJX it is padded to
+    upright retry (see RETRIES); a path falls if it does within its own length. All tries of all fallen pedestrians run as one batch; on MJX it is padded to
     the first rollout's batch when it fits, so no new shape compiles. Try t of path i draws with
     split(fold_in(key, t), N)[i], so the result does not depend on which other paths fell. Returns the new
     arrays and the kept try per path (0 = the first rollout; a path whose every try fell keeps try 0). On MJX
     the retry batch shares the first rollout's compiled shape while that is <= RETRY_SHARED_BATCH."""
     if retries < 0:
         raise ChatDynError(f"pedestrian retries must be >= 0, got {retries}")
-    fell = np.asarray(rec["fell"]).any(axis=1)
+    lengths = [min(len(p), rec["fell"].shape[1]) for p in paths]
+    # a fall counts while the path lasts: frames past its end are padding that no caller keeps
+    fell = np.array([np.asarray(rec["fell"][i, :n]).any() for i, n in enumerate(lengths)], bool)
     kept = np.zeros(len(paths), np.int32)
     idx = np.flatnonzero(fell)
     if retries == 0 or not len(idx):
@@ -370,7 +372,7 @@ def retry_falls(policy: Policy, paths: list[np.ndarray], key: jax.Array, rec: di
     first_batch = _batch_for(len(paths), len(tuple(par.devices(devices))))
     again = rollout(policy, [paths[i] for i in who], keys, devices, backend, n_frames=rec["fell"].shape[1],
                     min_batch=first_batch if first_batch <= RETRY_SHARED_BATCH else MIN_BATCH)
-    upright = ~np.asarray(again["fell"]).any(axis=1)
+    upright = np.array([not np.asarray(again["fell"][j, :lengths[i]]).any() for j, i in enumerate(who)], bool)
     out = {k: np.array(v) for k, v in rec.items()}
     for j in range(len(who) - 1, -1, -1):  # backwards, so the earliest upright try is written last
         if upright[j]:
