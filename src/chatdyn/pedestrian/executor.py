@@ -74,9 +74,9 @@ START_FRAME_MATCH = 0.3
 # A pedestrian that fell is simulated again from this many fresh start draws (another start frame among
 # START_FRAME_MATCH's, its own key per try; retry_falls), and the first try that stays upright replaces the fall.
 # Every kept result is one whole physics rollout from frame 0: nothing is spliced. The shipped 2441 on the
-# held-out 10 s paths (C MuJoCo, pedestrian_runs.md, session 28): seed 0 falls 12 -> 3 -> 2 of 1024 with 1 and 2
-# retries (E_f 0.089 -> 0.078 -> 0.075 m), seed 1 18 -> 8 -> 5 (0.110 -> 0.094 -> 0.086); a third retry
-# kept 0 and 1 more.
+# held-out 10 s paths with 2 retries (C MuJoCo, the eval's executor table, pedestrian_runs.md, session 28): falls
+# 12 -> 4 of 1024 (E_f 0.089 -> 0.079 m), 18 -> 4 (0.110 -> 0.082), 61 -> 13 of 4096 (0.107 -> 0.079); in a probe a
+# third retry kept 0, 1 and 6 more.
 RETRIES = 2
 # An MJX retry batch up to this size is padded to the first rollout's batch, so it reuses that compiled shape (a GPU
 # rollout this small costs its steps' latency, not its width); a larger first batch gets a retry batch of its own
