@@ -44,7 +44,8 @@ def bench(policy, n: int, seconds: float, retries: int, backend: str, seed: int)
     def ef(r):
         return float(np.linalg.norm(r["xpos"][:, :L, 0, :2] - paths, axis=-1).mean())
 
-    return {"paths": n, "rollout_cold_s": times[0], "rollout_warm_s": times[1], "retry_tries": int(fell.sum()) * retries,
+    return {"paths": n, "rollout_cold_s": times[0], "rollout_warm_s": times[1],
+            "retry_tries": int(fell.sum()) * retries,
             "retry_first_s": retry_times[0], "retry_warm_s": retry_times[1], "falls_first": int(fell.sum()),
             "falls_after": int(out["fell"][:, :L].any(axis=1).sum()), "upright_on_retry": int((kept > 0).sum()),
             "E_f_first": ef(rec), "E_f_after": ef(out)}

@@ -426,7 +426,8 @@ def realism_by_group(feats: np.ndarray, ref: np.ndarray) -> dict:
     return {name: frechet_distance(g[:, sl], r[:, sl]) for name, sl in FEATURE_GROUPS.items()}
 
 
-def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx", retries: int = 0) -> tuple[dict, np.ndarray]:
+def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx",
+             retries: int = 0) -> tuple[dict, np.ndarray]:
     """Metrics of one policy on one path set (one simulation per path), and its kinetic feature windows;
     with retries > 0 also "retried": the figures of what the executor returns when each fallen path is
     simulated again up to `retries` times (executor.retry_falls)."""
@@ -497,6 +498,12 @@ def _speed_bin_header(bins) -> list[str]:
     return ["| Method | " + " | ".join(_bin_labels(bins)) + " |", "|---|" + "---|" * (len(bins) - 1)]
 
 
+def _ci_cells(ci: dict) -> str:
+    """'E_f interval | fall-rate interval' table cells of an `intervals` answer."""
+    e, (f0, f1) = ci["E_f"], ci["fall_rate"]
+    return f"{f'{fmt(e[0])}-{fmt(e[1])}' if e else '—'} | {fmt(100 * f0, 1)}-{fmt(100 * f1, 1)} %"
+
+
 def markdown(result: dict) -> str:
     lines = ["# Pedestrian evaluation", "", f"Command: `{result['command']}`  ", f"Device: {result['device']} ({result.get('physics', 'mjx')} physics); "
              f"{result['paths']} held-out paths of {result['seconds']:g} s (seed {result['seed']}), "
@@ -519,24 +526,21 @@ def markdown(result: dict) -> str:
                   "Wilson's score interval for the fall rate):", "",
                   "| Method | E_f (m) | fall rate |", "|---|---|---|"]
         for name, r in ci_rows:
-            e, (f0, f1) = r["ci95"]["E_f"], r["ci95"]["fall_rate"]
-            lines.append(f"| {name} | {f'{fmt(e[0])}-{fmt(e[1])}' if e else '—'} | "
-                         f"{fmt(100 * f0, 1)}-{fmt(100 * f1, 1)} % |")
+            lines.append(f"| {name} | {_ci_cells(r['ci95'])} |")
     retried = [(n, r) for n, r in result["methods"].items() if r is not None and r.get("retried")]
     if retried:
         lines += ["", "The executor's figures (what `track_pedestrians` returns): a pedestrian that fell is simulated "
                   "again from another start draw, up to the given number of times, and the first try that stays "
                   "upright replaces the fall (executor.retry_falls; each kept result is one whole rollout). The rows "
                   "above are one simulation per path:", "",
-                  "| Method | paths | retries | falls first / upright on retry | E_f (m) ↓ | E_path (m) ↓ | fall rate ↓ | "
-                  "E_f 95 % | fall rate 95 % |", "|---|---|---|---|---|---|---|---|---|"]
+                  "| Method | paths | retries | falls first / upright on retry | E_f (m) ↓ | E_path (m) ↓ | "
+                  "fall rate ↓ | E_f 95 % | fall rate 95 % |", "|---|---|---|---|---|---|---|---|---|"]
         for name, r in retried:
             for label, x in (("held-out", r["retried"]), ("planner", (r.get("planner") or {}).get("retried"))):
                 if x:
-                    e, (f0, f1) = x["ci95"]["E_f"], x["ci95"]["fall_rate"]
-                    lines.append(f"| {name} | {label} | {x['retries']} | {x['first_falls']} / {x['upright_on_retry']} | "
-                                 f"{fmt(x['E_f'])} | {fmt(x['E_path'])} | {fmt(100 * x['fall_rate'], 1)} % | "
-                                 f"{f'{fmt(e[0])}-{fmt(e[1])}' if e else '—'} | {fmt(100 * f0, 1)}-{fmt(100 * f1, 1)} % |")
+                    lines.append(f"| {name} | {label} | {x['retries']} | {x['first_falls']} / "
+                                 f"{x['upright_on_retry']} | {fmt(x['E_f'])} | {fmt(x['E_path'])} | "
+                                 f"{fmt(100 * x['fall_rate'], 1)} % | {_ci_cells(x['ci95'])} |")
     if result.get("plan_paths"):
         lines += ["", f"Planner's pedestrian paths: {result['plan_paths']} trajectories of offline plans of the planner "
                   "evaluation's instructions (eval/plan_*.json), cut or held to the same length:", "",
