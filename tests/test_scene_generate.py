@@ -227,7 +227,8 @@ def test_fallen_pedestrians_are_noted_and_counted(monkeypatch):
     def track(plans, params=None, key=None, weights=None, timings=None):
         out = fake(plans)
         for q in out:  # a fell in all its tries, b stayed up on its first retry, c on its first simulation
-            for a, rec in zip(q.actors, ({"fell": True, "try": 0}, {"fell": False, "try": 1}, {"fell": False, "try": 0})):
+            records = ({"fell": True, "try": 0}, {"fell": False, "try": 1}, {"fell": False, "try": 0})
+            for a, rec in zip(q.actors, records):
                 a.extra["executor"] = {"kind": "pedestrian", **rec}
         return out
 

@@ -298,10 +298,6 @@ def extend_path(path: np.ndarray, length: int) -> np.ndarray:
     return np.concatenate([path, tail])
 
 
-def _frames_for(paths: list[np.ndarray]) -> int:
-    return int(np.ceil(max(p.shape[0] for p in paths) / FRAME_MULTIPLE) * FRAME_MULTIPLE)
-
-
 def _batch_for(n_paths: int, n_devices: int, min_batch: int = MIN_BATCH) -> int:
     return par.padded_size(max(min_batch, 1 << (n_paths - 1).bit_length()), n_devices)
 
@@ -318,7 +314,7 @@ def rollout(policy: Policy, paths: list[np.ndarray], key: jax.Array, devices: in
     for i, p in enumerate(paths):
         if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 2 or not np.isfinite(p).all():
             raise PlanError(f"pedestrian path {i}: expected finite (L >= 2, 2) xy points at 30 Hz, got {p.shape}")
-    need = _frames_for(paths)
+    need = int(np.ceil(max(p.shape[0] for p in paths) / FRAME_MULTIPLE) * FRAME_MULTIPLE)
     if n_frames is not None and (n_frames < need or n_frames % FRAME_MULTIPLE):
         raise ChatDynError(f"pedestrian rollout: n_frames {n_frames} must be a multiple of {FRAME_MULTIPLE} >= {need}")
     n_frames = n_frames or need
@@ -349,14 +345,14 @@ def rollout(policy: Policy, paths: list[np.ndarray], key: jax.Array, devices: in
 def retry_falls(policy: Policy, paths: list[np.ndarray], key: jax.Array, rec: dict, retries: int = RETRIES,
                 devices: int | None = None, backend: str = "auto") -> tuple[dict, np.ndarray]:
     """`rec` (rollout(policy, paths, key, ...)) with each fallen pedestrian's rows replaced by its first
-    upright retry (see RETRIES); a path falls if it does within its own length. All tries of all fallen pedestrians run as one batch; on MJX it is padded to
-    the first rollout's batch when it fits, so no new shape compiles. Try t of path i draws with
-    split(fold_in(key, t), N)[i], so the result does not depend on which other paths fell. Returns the new
-    arrays and the kept try per path (0 = the first rollout; a path whose every try fell keeps try 0). On MJX
-    the retry batch shares the first rollout's compiled shape while that is <= RETRY_SHARED_BATCH."""
+    upright retry (see RETRIES); a path falls if it does within its own length. All tries of all fallen
+    pedestrians run as one batch, on MJX in the first rollout's compiled shape while that is <=
+    RETRY_SHARED_BATCH. Try t of path i draws with split(fold_in(key, t), N)[i], so the result does not depend
+    on which other paths fell. Returns the new arrays and the kept try per path (0 = the first rollout; a path
+    whose every try fell keeps try 0)."""
     if retries < 0:
         raise ChatDynError(f"pedestrian retries must be >= 0, got {retries}")
-    lengths = [min(len(p), rec["fell"].shape[1]) for p in paths]
+    lengths = [len(p) for p in paths]
     # a fall counts while the path lasts: frames past its end are padding that no caller keeps
     fell = np.array([np.asarray(rec["fell"][i, :n]).any() for i, n in enumerate(lengths)], bool)
     kept = np.zeros(len(paths), np.int32)
