@@ -21,6 +21,12 @@ Hierarchical control (chatdyn/pedestrian/latent.py), two runs:
     python train/train_pedestrian.py --config full --hierarchy high --low-level low.msgpack --ckpt CK_HIGH \
         --minutes 8 --export policy.msgpack      # the export carries its low level: the executor runs it as is
 
+The teacher of PULSE's route to the latent space (chatdyn/pedestrian/imitation.py): a motion imitator that
+tracks the library's clips frame by frame (PHC's reward; --no-amp for the tracking reward alone):
+
+    python train/train_pedestrian.py --config full --task imitate --no-amp --ckpt CK_IMIT --minutes 8 \
+        --export imitator.msgpack        # evaluate: python eval/pedestrian_imitation_eval.py --weights imitator.msgpack
+
 --devices N trains data parallel on the first N visible devices (default: all): each device steps
 num_envs / N envs; checkpoints look the same for any N, so a run may resume on another device
 count. --distributed (or CHATDYN_DISTRIBUTED=1) joins a multi-host run first (jax.distributed).
@@ -49,6 +55,8 @@ def main(argv=None) -> int:
     ap.add_argument("--hierarchy", choices=["direct", "skill", "high"], default="direct",
                     help="direct: PD targets from the task policy (plain AMP); skill: pretrain the low-level latent "
                          "skill controller; high: a task policy over the latents of --low-level")
+    ap.add_argument("--task", choices=["follow", "imitate"], default=None,
+                    help="follow = paths (default); imitate = track the library's clips (the hierarchy's teacher)")
     ap.add_argument("--low-level", type=Path, default=None, help="--hierarchy high: the skill run's --export file")
     ap.add_argument("--latent-dim", type=int, default=None, help="skill latent size (default 32)")
     ap.add_argument("--plan-paths", type=int, default=None,
@@ -119,6 +127,8 @@ def main(argv=None) -> int:
                      f"{checkpoint.latest_step(args.ckpt)} (resume it without --init-policy)")
     if args.hierarchy == "high" and args.low_level is None:
         ap.error("--hierarchy high needs --low-level (the weight file a --hierarchy skill run exported)")
+    if args.task is not None:
+        cfg = dataclasses.replace(cfg, task=args.task)
     cfg = dataclasses.replace(cfg, hierarchy=args.hierarchy, low_level=str(args.low_level or ""),
                               **({"latent_dim": args.latent_dim} if args.latent_dim else {}))
     t0 = time.time()
@@ -151,7 +161,8 @@ def main(argv=None) -> int:
             ap.error(f"--init-policy {args.init_policy}: {e}")
     resumed = checkpoint.latest_step(args.ckpt)
     print(f"config {args.config}: {cfg.num_envs} envs x {cfg.rollout_len} steps, policy {cfg.policy_hidden}, "
-          f"value {cfg.value_hidden}, disc {cfg.disc_hidden}, hierarchy {cfg.hierarchy}; {len(devices)} device(s); "
+          f"value {cfg.value_hidden}, disc {cfg.disc_hidden}, task {cfg.task}, hierarchy {cfg.hierarchy}; "
+          f"{len(devices)} device(s); "
           + (f"resuming from iteration {resumed}" if resumed is not None else
              f"warm start from {args.init_policy} (policy held {cfg.policy_warmup} iterations)" if warm else
              "from scratch"), flush=True)

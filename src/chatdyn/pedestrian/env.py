@@ -115,6 +115,9 @@ class EnvConfig:
     # that speed, and the export 1993 (shipped then) fell from 67-89 % of such starts within 1.8 s (session 26
     # probe), a quarter of the "frame" starts spent on speeds no path asks for.
     init_max_speed: float = 0.0
+    # Imitation task only (imitation.py): an episode ends when the mean body distance to the reference frame
+    # exceeds this (m; PHC trains with 0.25 and counts a clip failed at 0.5).
+    imitation_max_error: float = 0.25
 
 
 def env_config_from_dict(d: dict) -> EnvConfig:
@@ -399,6 +402,13 @@ class PedestrianEnv:
         lift = jnp.where(fallen, self.cfg.fallen_clearance - lowest, jnp.maximum(0.0, -lowest))
         return qpos.at[2].add(lift), qvel, fallen, i.astype(jnp.int32)
 
+    def start_data(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
+        """Physics data of a start pose, PD targets at its hinge angles."""
+        d = mjx.forward(self.model, self._data0.replace(qpos=qpos, qvel=qvel, ctrl=qpos[7:]))
+        # make_data has weakly typed scalars (time); step outputs strong ones: unify them, or every
+        # jitted function fed first by reset and then by step would compile twice
+        return jax.tree_util.tree_map(lambda x: x.astype(x.dtype) if isinstance(x, jax.Array) else x, d)
+
     # -- API ---------------------------------------------------------------------------------------
     def reset(self, key: jax.Array, path: jax.Array | None = None) -> State:
         k_pose, k_path, k_next = jax.random.split(key, 3)
@@ -429,10 +439,7 @@ class PedestrianEnv:
                 local = jnp.where(jax.random.uniform(k_use) < self.cfg.plan_path_prob, planned, local)
             c, s = jnp.cos(yaw), jnp.sin(yaw)
             path = local @ jnp.array([[c, s], [-s, c]]) + qpos[:2]
-        d = mjx.forward(self.model, self._data0.replace(qpos=qpos, qvel=qvel, ctrl=qpos[7:]))
-        # make_data has weakly typed scalars (time); step outputs strong ones: unify them, or every
-        # jitted function fed first by reset and then by step would compile twice
-        d = jax.tree_util.tree_map(lambda x: x.astype(x.dtype) if isinstance(x, jax.Array) else x, d)
+        d = self.start_data(qpos, qvel)
         t = jnp.zeros((), jnp.int32)
         task = jnp.zeros(self.cfg.task_slots)
         task_mask = jnp.zeros(self.cfg.task_kinds)
@@ -445,21 +452,25 @@ class PedestrianEnv:
                    "blown_up": jnp.zeros(()), "qvel_clipped": jnp.zeros(())}
         return State(d, self._observe(d, path, t, task, task_mask), jnp.zeros(()), jnp.zeros(()), metrics, info)
 
-    def step(self, state: State, action: jax.Array) -> State:
+    def advance(self, d0: mjx.Data, action: jax.Array) -> tuple[mjx.Data, jax.Array, jax.Array]:
+        """One control step of physics from d0 under a policy action: (data, qvel clipped, blown up). A blown-up
+        simulation must not poison the batch (rewards, statistics, gradients): it returns d0 unchanged."""
         cfg = self.cfg
         target = self._act_mid + self._act_half * cfg.action_scale * jnp.clip(action, -1.0, 1.0)
-        d = state.pipeline_state.replace(ctrl=target)
+
         def sub(_, carry):
             x, clipped = carry
             x, c = self._physics_step(x)
             return x, clipped | c
 
-        d, clipped = jax.lax.fori_loop(0, self.substeps, sub, (d, jnp.zeros((), bool)))
+        d, clipped = jax.lax.fori_loop(0, self.substeps, sub, (d0.replace(ctrl=target), jnp.zeros((), bool)))
         bad = (~jnp.all(jnp.isfinite(d.qpos)) | ~jnp.all(jnp.isfinite(d.qvel))
                | (jnp.max(jnp.abs(d.qvel)) > cfg.blowup_qvel))
-        # a blown-up simulation must not poison the batch (rewards, statistics, gradients): keep the
-        # last good state; the episode ends here
-        d = select_data(bad, state.pipeline_state, d)
+        return select_data(bad, d0, d), clipped, bad
+
+    def step(self, state: State, action: jax.Array) -> State:
+        cfg = self.cfg
+        d, clipped, bad = self.advance(state.pipeline_state, action)  # a blow-up ends the episode below
         t = state.info["t"] + 1
         path = state.info["path"]
         p_ref = path[jnp.clip(t, 0, self.path_len - 1)]

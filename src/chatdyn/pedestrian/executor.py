@@ -183,6 +183,9 @@ def _refuse_skill(path, cfg: dict) -> None:
     if isinstance(cfg, dict) and cfg.get("hierarchy") == "skill":
         raise ChatDynError(f"{path}: a low-level skill controller (it needs a latent, not a path); train a "
                            "--hierarchy high policy on it and run that")
+    if isinstance(cfg, dict) and cfg.get("task", "follow") != "follow":
+        raise ChatDynError(f"{path}: a motion imitator (task {cfg.get('task')!r}: it tracks reference clips, "
+                           "not paths); eval/pedestrian_imitation_eval.py evaluates it")
 
 
 def as_policy(params, env_config: EnvConfig | None = None) -> Policy:

@@ -91,6 +91,9 @@ class TrainConfig:
     # "skill" = pretrain a low-level controller on a latent skill space (style + encoder reward);
     # "high" = a task policy that outputs latents for the frozen low level in `low_level` (a file)
     hierarchy: str = "direct"
+    # "follow" = the trajectory-following task; "imitate" = track the library's clips frame by frame
+    # (imitation.py: the motion-imitation teacher of PULSE's route to a latent space; direct PD control)
+    task: str = "follow"
     latent_dim: int = 32
     z_steps: tuple[int, int] = (30, 150)  # control steps a skill latent is held (1-5 s)
     w_enc: float = 0.5
@@ -127,6 +130,7 @@ FULL = TrainConfig()
 PAPER = TrainConfig(policy_hidden=(2048, 1024), value_hidden=(1024, 512), disc_hidden=(1024, 512))
 CONFIGS = {"tiny": TINY, "full": FULL, "paper": PAPER}
 LOSS_KEYS = ("policy_loss", "value_loss", "disc_loss")
+TASKS = ("follow", "imitate")
 
 
 def expert_window_weights(library, starts: np.ndarray, mode: str) -> np.ndarray:
@@ -309,6 +313,10 @@ def sizes_of(cfg: TrainConfig) -> tuple[int, int]:
     from chatdyn.pedestrian import features as Fe
     from chatdyn.pedestrian import humanoid as H
 
+    if cfg.task == "imitate":
+        from chatdyn.pedestrian.imitation import OBS_SIZE
+
+        return OBS_SIZE, H.NUM_JOINTS
     if cfg.hierarchy == "skill":
         return Fe.PROPRIO_SIZE + cfg.latent_dim, H.NUM_JOINTS
     if cfg.hierarchy == "high":
@@ -333,6 +341,14 @@ def make_env_for(cfg: TrainConfig):
 
     if cfg.hierarchy not in latent.HIERARCHIES:
         raise ChatDynError(f"hierarchy {cfg.hierarchy!r}: expected one of {', '.join(latent.HIERARCHIES)}")
+    if cfg.task not in TASKS:
+        raise ChatDynError(f"task {cfg.task!r}: expected one of {', '.join(TASKS)}")
+    if cfg.task == "imitate":
+        if cfg.hierarchy != "direct":
+            raise ChatDynError(f"task 'imitate' trains a direct-PD imitator, not hierarchy {cfg.hierarchy!r}")
+        from chatdyn.pedestrian.imitation import make_imitation_env
+
+        return make_imitation_env(cfg.env)
     if cfg.hierarchy == "skill":
         return latent.SkillEnv(make_env(latent.skill_base_config(cfg.env)), cfg.latent_dim, cfg.z_steps)
     if cfg.high_disc not in ("frozen", "train"):
@@ -436,6 +452,8 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
                                    f"minibatches; use fewer devices or more envs")
     env = env if env is not None else make_env_for(cfg)
     skill = cfg.hierarchy == "skill"
+    if cfg.mirror_weight > 0 and cfg.task != "follow":
+        raise ChatDynError(f"mirror_weight: the mirror of task {cfg.task!r}'s observation is not defined")
     if cfg.mirror_weight < 0 or (cfg.mirror_weight > 0 and cfg.hierarchy != "direct"):
         raise ChatDynError(f"mirror_weight {cfg.mirror_weight}: must be >= 0, and > 0 only with direct PD control "
                            f"(hierarchy {cfg.hierarchy!r}: a latent has no mirror)")
