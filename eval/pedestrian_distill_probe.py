@@ -82,7 +82,7 @@ def main(argv=None) -> int:
             d.qpos[:], d.qvel[:], d.ctrl[:] = q, v, q[7:]
             mujoco.mj_forward(m, d)
         act = N._act_fn(pol.hidden, nu, cfg.traj_points, cfg.traj_stride, cfg.task_slots + cfg.task_kinds,
-                        pol.low_key, cfg.max_lead)
+                        pol.low_key, cfg.max_lead, pol.activation)
         nb = m.nbody
         xpos, xquat = np.zeros((n, nb, 3), np.float32), np.zeros((n, nb, 4), np.float32)
         cvel, com = np.zeros((n, nb, 6), np.float32), np.zeros((n, 3), np.float32)

@@ -680,8 +680,10 @@ def main(argv=None) -> int:
         r_low, feats_low = evaluate(policy, low, args.seed + 1, args.backend)
         r.update(realism(feats, ref))
         lo = realism(feats_low, ref_low) if len(ref_low) > 1 else {"FID": float("nan"), "Div": float("nan")}
-        control = ("hierarchical: latent %d-D over a pretrained low level" % policy.low.latent_dim
-                   if policy.low is not None else "direct PD targets")
+        control = ("direct PD targets" if policy.low is None else
+                   "hierarchical: residual %d-D on a PULSE prior + decoder" % policy.low.latent_dim
+                   if policy.low_key[0] == "pulse" else
+                   "hierarchical: latent %d-D over a pretrained low level" % policy.low.latent_dim)
         if planned is not None:
             r["planner"] = evaluate(policy, planned, args.seed + 2, args.backend, tries)[0]
         r.update({"l-FID": lo["FID"], "l-Div": lo["Div"], "low": r_low, "weights": str(w), "control": control,

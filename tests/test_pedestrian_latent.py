@@ -169,7 +169,7 @@ def test_skill_then_high_level_train_export_and_execute(tmp_path, capsys):
     for a, b in zip(jax.tree.leaves(learner.disc), jax.tree.leaves(low.disc)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     policy = executor.load_policy(high_file)
-    assert policy.low is not None and policy.low.latent_dim == 4 and policy.low_key[2] == NJ
+    assert policy.low is not None and policy.low_key == ("ase", policy.low.hidden, 4, NJ)
     path = np.stack([np.linspace(0, 1.5, 40), np.zeros(40)], 1)
     rec = executor.rollout(policy, [path], jax.random.PRNGKey(0), backend="native")
     assert rec["xpos"].shape[2:] == (15, 3) and np.isfinite(rec["xpos"]).all()

@@ -21,6 +21,13 @@ Hierarchical control (chatdyn/pedestrian/latent.py), two runs:
     python train/train_pedestrian.py --config full --hierarchy high --low-level low.msgpack --ckpt CK_HIGH \
         --minutes 8 --export policy.msgpack      # the export carries its low level: the executor runs it as is
 
+or over a PULSE student's prior and decoder (chatdyn/pedestrian/pulse.py, train/distill_pedestrian.py), the policy
+outputting a residual on the prior's mean; a path follower's student can be the warm start (its encoder):
+
+    python train/train_pedestrian.py --config full --hierarchy pulse --low-level student.msgpack --ckpt CK_PULSE \
+        --minutes 8 --init-policy student.msgpack --set policy_hidden=512,256 --set policy_activation=silu \
+        --export policy.msgpack
+
 The teacher of PULSE's route to the latent space (chatdyn/pedestrian/imitation.py): a motion imitator that
 tracks the library's clips frame by frame (PHC's reward; --no-amp for the tracking reward alone):
 
@@ -52,13 +59,15 @@ def main(argv=None) -> int:
     ap.add_argument("--no-amp", action="store_true", help="baseline: PPO on the task reward only")
     ap.add_argument("--task-warmup", type=int, default=None,
                     help="style first: ramp the task reward weight in over this many iterations (from iteration 0)")
-    ap.add_argument("--hierarchy", choices=["direct", "skill", "high"], default="direct",
+    ap.add_argument("--hierarchy", choices=["direct", "skill", "high", "pulse"], default="direct",
                     help="direct: PD targets from the task policy (plain AMP); skill: pretrain the low-level latent "
-                         "skill controller; high: a task policy over the latents of --low-level")
+                         "skill controller; high: a task policy over the latents of --low-level; pulse: a task "
+                         "policy over the prior and decoder of the PULSE student --low-level")
     ap.add_argument("--task", choices=["follow", "imitate"], default=None,
                     help="follow = paths (default); imitate = track the library's clips (the hierarchy's teacher)")
-    ap.add_argument("--low-level", type=Path, default=None, help="--hierarchy high: the skill run's --export file")
-    ap.add_argument("--latent-dim", type=int, default=None, help="skill latent size (default 32)")
+    ap.add_argument("--low-level", type=Path, default=None,
+                    help="--hierarchy high: the skill run's --export file; pulse: a distilled student")
+    ap.add_argument("--latent-dim", type=int, default=None, help="skill latent size (default 32; pulse: the student's)")
     ap.add_argument("--plan-paths", type=int, default=None,
                     help="planner pedestrian paths in the training mix (pool size; 0 = random paths only; "
                          "full default 256, a quarter of the episodes)")
@@ -127,6 +136,15 @@ def main(argv=None) -> int:
                      f"{checkpoint.latest_step(args.ckpt)} (resume it without --init-policy)")
     if args.hierarchy == "high" and args.low_level is None:
         ap.error("--hierarchy high needs --low-level (the weight file a --hierarchy skill run exported)")
+    if args.hierarchy == "pulse":
+        if args.low_level is None:
+            ap.error("--hierarchy pulse needs --low-level (a student train/distill_pedestrian.py exported)")
+        from chatdyn.pedestrian import pulse
+
+        try:
+            args.latent_dim = args.latent_dim or pulse.load_student(args.low_level).latent_dim
+        except ChatDynError as e:
+            ap.error(f"--low-level: {e}")
     if args.task is not None:
         cfg = dataclasses.replace(cfg, task=args.task)
     cfg = dataclasses.replace(cfg, hierarchy=args.hierarchy, low_level=str(args.low_level or ""),
@@ -173,14 +191,19 @@ def main(argv=None) -> int:
         from chatdyn.pedestrian import latent
 
         payload = {"policy": learner.policy, "obs_stats": normalize.to_stored(learner.obs_stats)}
+        extra_meta = {}
         if cfg.hierarchy == "high":  # self-contained: the executor needs the frozen low level too
             payload["low"] = latent.low_level_payload(trainer.env.low)
+        if cfg.hierarchy == "pulse":
+            from chatdyn.pedestrian import pulse
+
+            payload["low"], extra_meta["low_level"] = pulse.student_payload(trainer.env.low)
         if cfg.hierarchy == "skill":  # the high level's style critic (frozen there)
             payload["disc"] = learner.disc
         checkpoint.save_params(args.export, payload,
                                meta={"command": " ".join(sys.argv), "iteration": int(learner.iteration),
                                      "config": dataclasses.asdict(cfg), "device": str(jax.devices()[0]),
-                                     "devices": len(devices)})
+                                     "devices": len(devices), **extra_meta})
     return 0
 
 

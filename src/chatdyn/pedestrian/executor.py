@@ -92,7 +92,10 @@ class Policy:
     obs_stats: normalize.RunningStats
     env_config: EnvConfig = EnvConfig()
     meta: dict = dataclasses.field(default_factory=dict, compare=False)
-    low: Any = None  # a latent.LowLevel when this is a high-level policy over a skill space
+    # the frozen low level of a hierarchical policy: a latent.LowLevel (hierarchy "high", over ASE skills) or a
+    # pulse.Student (hierarchy "pulse", over a PULSE prior + decoder); None for direct PD control
+    low: Any = None
+    activation: str = "relu"  # the MLP's (a PULSE student's encoder, run as a policy, has SiLU)
 
     @property
     def hidden(self) -> tuple[int, ...]:
@@ -100,28 +103,26 @@ class Policy:
 
     @property
     def low_key(self) -> tuple | None:
-        """The low level's static shape (hidden widths, latent size, joints), or None for direct PD control."""
-        return None if self.low is None else (self.low.hidden, self.low.latent_dim, self.low.action_size)
+        """The low level's static shape (latent.low_composer), or None for direct PD control."""
+        return None if self.low is None else self.low.key
 
     def tree(self) -> dict:
         """The parameters a compiled rollout takes: the MLP, and the frozen low level when there is one."""
         if self.low is None:
             return self.params
-        return dict(self.params, low={"params": self.low.params, "stats": self.low.obs_stats})
+        return dict(self.params, low=self.low.low_tree())
 
 
-def make_actor(hidden: tuple[int, ...], action_size: int, low_key: tuple | None):
+def make_actor(hidden: tuple[int, ...], action_size: int, low_key: tuple | None, activation: str = "relu"):
     """act(tree, stats, obs) -> PD actions: the policy mean, or the low level's action for its latent."""
-    from chatdyn.pedestrian.latent import compose_action
+    from chatdyn.pedestrian.latent import low_composer
 
-    net = make_mlp(hidden, action_size if low_key is None else low_key[1], act="relu", out_scale=0.01)
-    low_net = None if low_key is None else make_mlp(low_key[0], low_key[2], act="relu", out_scale=0.01)
+    compose, latent_dim = (None, None) if low_key is None else low_composer(low_key)
+    net = make_mlp(hidden, action_size if low_key is None else latent_dim, act=activation, out_scale=0.01)
 
     def act(tree, stats, obs):
         a = net.apply(tree["mlp"], normalize.normalize(stats, obs))
-        if low_net is not None:
-            a = compose_action(low_net, tree["low"]["params"], tree["low"]["stats"], obs, a)
-        return a
+        return a if compose is None else compose(tree["low"], obs, a)
 
     return act
 
@@ -155,28 +156,38 @@ def load_policy(path: str | Path) -> Policy:
         payload = flax.serialization.msgpack_restore(path.read_bytes())
     except Exception as e:
         raise ChatDynError(f"{path}: not a msgpack policy file ({type(e).__name__})") from None
-    from chatdyn.pedestrian import latent
+    from chatdyn.pedestrian import latent, pulse
 
     if "state" in payload:  # a training checkpoint: rebuild the trainer's state layout from its config
         from chatdyn.pedestrian import ppo
 
         learner, step, cfg, _ = ppo.restore_checkpoint_file(path)
         _refuse_skill(path, cfg)
-        low = latent.load_low_level(cfg["low_level"]) if cfg.get("hierarchy") == "high" else None
+        hierarchy = cfg.get("hierarchy")
+        low = (latent.load_low_level(cfg["low_level"]) if hierarchy == "high" else
+               pulse.load_student(cfg["low_level"]) if hierarchy == "pulse" else None)
         return Policy(learner.policy, learner.obs_stats, _env_config_from(cfg), {"config": cfg, "iteration": step},
-                      low)
+                      low, cfg.get("policy_activation", "relu"))
     raw, meta = checkpoint.load_params(path)
+    if meta.get("format") == pulse.FORMAT:  # a path follower's distilled student: its encoder is the high level
+        try:
+            return pulse.as_policy(pulse.student_from(raw, meta, str(path)))
+        except ChatDynError as e:
+            raise ChatDynError(f"{path}: {e}") from None
     if "policy" not in raw or "obs_stats" not in raw:
         raise ChatDynError(f"{path}: expected 'policy' and 'obs_stats' in the weight file")
     cfg = meta.get("config", {}) or {}
     _refuse_skill(path, cfg)
     params = jax.tree_util.tree_map(jnp.asarray, raw["policy"])
-    low = None
-    if cfg.get("hierarchy") == "high":
+    low, hierarchy = None, cfg.get("hierarchy")
+    if hierarchy in latent.LOW_LEVEL_HIERARCHIES:
         if "low" not in raw:
             raise ChatDynError(f"{path}: a high-level policy without its low level ('low' is missing)")
-        low = latent.low_level_from(raw["low"], cfg.get("latent_dim"), f"{path} (its low level)")
-    return Policy(params, normalize.from_stored(raw["obs_stats"]), _env_config_from(cfg), meta, low)
+        where = f"{path} (its low level)"
+        low = (latent.low_level_from(raw["low"], cfg.get("latent_dim"), where) if hierarchy == "high" else
+               pulse.student_from(raw["low"], meta.get("low_level") or {}, where))
+    return Policy(params, normalize.from_stored(raw["obs_stats"]), _env_config_from(cfg), meta, low,
+                  cfg.get("policy_activation", "relu"))
 
 
 def _refuse_skill(path, cfg: dict) -> None:
@@ -233,9 +244,9 @@ def _env(env_config: EnvConfig, n_frames: int) -> PedestrianEnv:
 
 @lru_cache(maxsize=8)
 def _rollout_fn(env_config: EnvConfig, hidden: tuple[int, ...], n_frames: int, devices: tuple = (),
-                low_key: tuple | None = None):
+                low_key: tuple | None = None, activation: str = "relu"):
     env = _env(env_config, n_frames)
-    act = make_actor(hidden, env.action_size, low_key)
+    act = make_actor(hidden, env.action_size, low_key, activation)
     mesh = par.make_mesh(list(devices) or par.devices(1))
     rep, rows = par.sharding(mesh, par.P()), par.sharding(mesh, par.P(par.DATA))
 
@@ -331,7 +342,7 @@ def rollout(policy: Policy, paths: list[np.ndarray], key: jax.Array, devices: in
         L = native_env(rollout_env_config(policy.env_config, n_frames)).path_len
         padded = np.stack([extend_path(p, L) for p in paths])
         return rollout_native(policy, padded, n_frames, keys)
-    env, run = _rollout_fn(policy.env_config, policy.hidden, n_frames, devs, policy.low_key)
+    env, run = _rollout_fn(policy.env_config, policy.hidden, n_frames, devs, policy.low_key, policy.activation)
     _check_policy(policy, env)
     n = _batch_for(len(paths), len(devs), min_batch)
     padded = [extend_path(p, env.path_len) for p in paths]

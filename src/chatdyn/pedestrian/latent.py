@@ -15,8 +15,14 @@ Two stages, both trained by the PPO + AMP trainer (ppo.py, `TrainConfig.hierarch
    fresh one): the low level keeps the motion inside the learned skill space and the pretrained
    critic scores it without a new adversarial game.
 
-The executor runs a high-level weight file (it carries its low level) with the same composition
-(`compose_action`), on MJX and on C MuJoCo.
+"pulse" is the same high level over another frozen low level: the prior and decoder of a PULSE student
+(pulse.py, distilled from a direct-PD teacher), whose action is a residual r on the prior's mean and acts
+through D(p, mu_p + r). Its student carries no discriminator, so a pulse run trains a fresh one (or none).
+
+A low level (a `LowLevel` here, or a pulse.Student) gives `key` (its static shape), `low_tree()` (its frozen
+arrays), `latent_dim`, `action_size` and `env` (its run's EnvConfig fields); `low_composer(key)` builds the
+composition. The executor runs a high-level weight file (it carries its low level) with the same composition,
+on MJX and on C MuJoCo.
 """
 
 from __future__ import annotations
@@ -35,7 +41,8 @@ from chatdyn.pedestrian.env import PHYSICS_FIELDS
 from chatdyn.rl import normalize
 from chatdyn.rl.networks import make_mlp
 
-HIERARCHIES = ("direct", "skill", "high")
+HIERARCHIES = ("direct", "skill", "high", "pulse")
+LOW_LEVEL_HIERARCHIES = ("high", "pulse")  # a task policy over a frozen low level
 
 
 def unit(z: jax.Array) -> jax.Array:
@@ -71,10 +78,33 @@ class LowLevel:
     def net(self):
         return make_mlp(self.hidden, self.action_size, act="relu", out_scale=0.01)
 
+    @property
+    def key(self) -> tuple:
+        return ("ase", self.hidden, self.latent_dim, self.action_size)
+
+    def low_tree(self) -> dict:
+        return {"params": self.params, "stats": self.obs_stats}
+
 
 def compose_action(low_net, low_params, low_stats, obs: jax.Array, z_raw: jax.Array) -> jax.Array:
     """PD action of the low level for a raw latent (the high level's output) and the env observation."""
     return low_net.apply(low_params["mlp"], normalize.normalize(low_stats, low_obs(obs, unit(z_raw))))
+
+
+def low_composer(key: tuple):
+    """(compose(low_tree, obs, raw) -> PD action, width of raw) of a low level's `key`: an ASE skill
+    controller (raw: a latent, normalised onto the sphere) or a PULSE prior + decoder (raw: a residual on the
+    prior's mean)."""
+    if key[0] == "ase":
+        _, hidden, latent_dim, action_size = key
+        net = make_mlp(hidden, action_size, act="relu", out_scale=0.01)
+        return (lambda t, obs, raw: compose_action(net, t["params"], t["stats"], obs, raw)), latent_dim
+    if key[0] == "pulse":
+        from chatdyn.pedestrian import pulse
+
+        nets = key[1]
+        return (lambda t, obs, raw: pulse.prior_decode(t["params"], t["stats"], obs, raw, nets)), nets.latent_dim
+    raise ChatDynError(f"low level of kind {key[0]!r}: expected 'ase' or 'pulse'")
 
 
 class SkillEnv:
@@ -115,24 +145,23 @@ class SkillEnv:
 
 
 class HighLevelEnv:
-    """Task env for the high level: the action is a raw latent, the frozen low level acts on it."""
+    """Task env for the high level: the action is a raw latent (or residual), the frozen low level acts on it."""
 
-    def __init__(self, base, low: LowLevel):
+    def __init__(self, base, low):
         if low.action_size != base.action_size:
             raise ChatDynError(f"low-level controller acts on {low.action_size} joints, the env has {base.action_size}")
         self.base, self.low = base, low
         self.library = base.library
         self.cfg = base.cfg
         self.obs_size = base.obs_size
-        self.action_size = low.latent_dim
-        self._low_net = low.net()
+        self._compose, self.action_size = low_composer(low.key)
+        self._low_tree = low.low_tree()
 
     def reset(self, key: jax.Array, path: jax.Array | None = None):
         return self.base.reset(key, path)
 
     def step(self, state, action: jax.Array):
-        a = compose_action(self._low_net, self.low.params, self.low.obs_stats, state.obs, action)
-        return self.base.step(state, a)
+        return self.base.step(state, self._compose(self._low_tree, state.obs, action))
 
 
 def skill_base_config(env_cfg):
@@ -144,7 +173,7 @@ def skill_base_config(env_cfg):
 LOW_LEVEL_ENV_FIELDS = ("pd_offset", "control_hz", *PHYSICS_FIELDS)
 
 
-def check_low_level_env(low: LowLevel, env_cfg, where: str) -> None:
+def check_low_level_env(low, env_cfg, where: str) -> None:
     """Refuse a high-level env whose action meaning or physics differs from its low level's skill run."""
     if low.env is None:
         return
@@ -190,6 +219,6 @@ def low_level_payload(low: LowLevel) -> dict:
     return {"policy": low.params, "obs_stats": normalize.to_stored(low.obs_stats)}
 
 
-__all__ = ["HIERARCHIES", "unit", "sample_z", "low_obs", "LowLevel", "compose_action", "SkillEnv", "HighLevelEnv",
+__all__ = ["HIERARCHIES", "LOW_LEVEL_HIERARCHIES", "low_composer", "unit", "sample_z", "low_obs", "LowLevel", "compose_action", "SkillEnv", "HighLevelEnv",
            "skill_base_config", "LOW_LEVEL_ENV_FIELDS", "check_low_level_env", "load_low_level", "low_level_from",
            "low_level_payload"]

@@ -173,14 +173,14 @@ def start_states(env: NativeEnv, paths: np.ndarray, keys: jax.Array) -> tuple[np
 # -- observation + policy ---------------------------------------------------------------------------
 @lru_cache(maxsize=8)
 def _act_fn(hidden: tuple[int, ...], action_size: int, traj_points: int, traj_stride: int, task_size: int,
-            low_key: tuple | None = None, max_lead: float = 0.0):
+            low_key: tuple | None = None, max_lead: float = 0.0, activation: str = "relu"):
     """jit(params, stats, xpos, xquat, cvel, root_com, paths, clock, first) -> (policy mean actions (B, nu),
     observations, clock): the env's _observe on the MjData arrays (world body included, as in mjx.Data),
     normalised, through the MLP. `clock` (B,) is each pedestrian's observed-path frame, advanced here as
     PedestrianEnv.step advances it (unless `first`: frame 0 is observed at 0)."""
     from chatdyn.pedestrian.executor import make_actor
 
-    actor = make_actor(hidden, action_size, low_key)
+    actor = make_actor(hidden, action_size, low_key, activation)
 
     def observe(xpos, xquat, cvel, root_com, path, t):
         # subtree_com row 1 is all body_velocities reads; the namespace stands in for mjx.Data
@@ -275,7 +275,7 @@ def _rollout(policy, paths, n_frames: int, key) -> tuple[dict, np.ndarray]:
     # batch padded to a power of two so a scene of 3 and one of 4 share the compiled policy call
     b = 1 << (n - 1).bit_length()
     act = _act_fn(policy.hidden, env.action_size, cfg.traj_points, cfg.traj_stride, cfg.task_slots + cfg.task_kinds,
-                  policy.low_key, cfg.max_lead)
+                  policy.low_key, cfg.max_lead, policy.activation)
     path_dev = jnp.asarray(np.concatenate([paths, np.repeat(paths[:1], b - n, 0)]))
     nb = m.nbody
     xpos, xquat = np.zeros((b, nb, 3), np.float32), np.zeros((b, nb, 4), np.float32)

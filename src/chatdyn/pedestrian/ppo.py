@@ -69,6 +69,7 @@ class TrainConfig:
     max_grad_norm: float = 1.0
     init_log_std: float = -2.9  # AMP's fixed-ish exploration noise
     policy_hidden: tuple[int, ...] = (1024, 512)
+    policy_activation: str = "relu"  # "silu" to warm-start a pulse high level from its student's encoder
     value_hidden: tuple[int, ...] = (512, 256)
     disc_hidden: tuple[int, ...] = (512, 256)
     amp_window: int = 2
@@ -89,7 +90,9 @@ class TrainConfig:
     use_amp: bool = True
     # hierarchical control (latent.py): "direct" = PD targets from the task policy (plain AMP);
     # "skill" = pretrain a low-level controller on a latent skill space (style + encoder reward);
-    # "high" = a task policy that outputs latents for the frozen low level in `low_level` (a file)
+    # "high" = a task policy that outputs latents for the frozen low level in `low_level` (a file);
+    # "pulse" = a task policy that outputs a residual on the prior's mean of the PULSE student in `low_level`
+    # (pulse.py; the student has no discriminator: AMP trains a fresh one, or use_amp=False)
     hierarchy: str = "direct"
     # "follow" = the trajectory-following task; "imitate" = track the library's clips frame by frame
     # (imitation.py: the motion-imitation teacher of PULSE's route to a latent space; direct PD control)
@@ -292,7 +295,8 @@ class Trainer:
 def _nets(cfg: TrainConfig, action_size: int):
     # a high level's raw latent is normalised onto the sphere: a near-zero initial mean would leave its
     # direction to the exploration noise (a new skill every step); a unit-scale head keeps it smooth in obs
-    policy_net = make_mlp(cfg.policy_hidden, action_size, act="relu", out_scale=1.0 if cfg.hierarchy == "high" else 0.01)
+    policy_net = make_mlp(cfg.policy_hidden, action_size, act=cfg.policy_activation,
+                          out_scale=1.0 if cfg.hierarchy == "high" else 0.01)
     value_net = make_mlp(cfg.value_hidden, 1, act="relu")
     disc_net = amp.make_discriminator(cfg.disc_hidden, disc_outputs(cfg))
     clip = optax.clip_by_global_norm(cfg.max_grad_norm)
@@ -319,7 +323,7 @@ def sizes_of(cfg: TrainConfig) -> tuple[int, int]:
         return OBS_SIZE, H.NUM_JOINTS
     if cfg.hierarchy == "skill":
         return Fe.PROPRIO_SIZE + cfg.latent_dim, H.NUM_JOINTS
-    if cfg.hierarchy == "high":
+    if cfg.hierarchy in ("high", "pulse"):
         return obs_size_of(cfg.env), cfg.latent_dim
     return obs_size_of(cfg.env), H.NUM_JOINTS
 
@@ -353,15 +357,23 @@ def make_env_for(cfg: TrainConfig):
         return latent.SkillEnv(make_env(latent.skill_base_config(cfg.env)), cfg.latent_dim, cfg.z_steps)
     if cfg.high_disc not in ("frozen", "train"):
         raise ChatDynError(f"high_disc {cfg.high_disc!r}: expected 'frozen' or 'train'")
-    if cfg.hierarchy == "high":
+    if cfg.hierarchy in latent.LOW_LEVEL_HIERARCHIES:
         if not cfg.low_level:
-            raise ChatDynError("hierarchy 'high' needs low_level: the weight file of a --hierarchy skill run")
-        low = latent.load_low_level(cfg.low_level)
+            raise ChatDynError(f"hierarchy {cfg.hierarchy!r} needs low_level: the weight file of a "
+                               + ("--hierarchy skill run" if cfg.hierarchy == "high" else "distilled PULSE student"))
+        low = _low_level_of(cfg)
         if low.latent_dim != cfg.latent_dim:
             raise ChatDynError(f"{cfg.low_level}: latent_dim {low.latent_dim}, the config says {cfg.latent_dim}")
         latent.check_low_level_env(low, cfg.env, cfg.low_level)
         return latent.HighLevelEnv(make_env(cfg.env, path_pool=_path_pool(cfg)), low)
     return make_env(cfg.env, path_pool=_path_pool(cfg))
+
+
+def _low_level_of(cfg: TrainConfig):
+    """The frozen low level a "high" or "pulse" config names."""
+    from chatdyn.pedestrian import latent, pulse
+
+    return latent.load_low_level(cfg.low_level) if cfg.hierarchy == "high" else pulse.load_student(cfg.low_level)
 
 
 def _path_pool(cfg: TrainConfig):
@@ -390,9 +402,17 @@ def warm_start_from(policy, cfg: TrainConfig) -> Callable[[Learner], Learner]:
     """A `Trainer.train` warm start that puts an exported policy (executor.Policy: weights and
     observation statistics) into a fresh learner; value net and discriminator start fresh (hold the
     policy for `cfg.policy_warmup` iterations while they learn). The export must have this config's
-    policy layout, action meaning (pd_offset, control_hz) and observed path (traj_points, traj_stride)."""
-    if cfg.hierarchy != "direct" or policy.low is not None:
-        raise ChatDynError("warm start: only direct-PD policies (hierarchy 'direct') can be warm-started")
+    policy layout, action meaning (pd_offset, control_hz) and observed path (traj_points, traj_stride).
+    A "pulse" run starts from a policy over its own low level: a path follower's student (pulse.as_policy: its
+    encoder; policy_hidden and policy_activation as the encoder's) or an export of a pulse run on that student."""
+    if cfg.hierarchy == "pulse":
+        _check_same_low_level(policy, cfg)
+    elif cfg.hierarchy != "direct" or policy.low is not None:
+        raise ChatDynError("warm start: only direct-PD policies (hierarchy 'direct') and pulse high levels can be "
+                           "warm-started")
+    if policy.activation != cfg.policy_activation:
+        raise ChatDynError(f"warm start: the export's MLP has activation {policy.activation!r}, this config "
+                           f"{cfg.policy_activation!r} (--set policy_activation={policy.activation})")
     for f in ("pd_offset", "traj_points", "traj_stride", "control_hz"):
         if getattr(policy.env_config, f) != getattr(cfg.env, f):
             raise ChatDynError(f"warm start: the export has env {f}={getattr(policy.env_config, f)!r}, this run "
@@ -400,6 +420,8 @@ def warm_start_from(policy, cfg: TrainConfig) -> Callable[[Learner], Learner]:
 
     new = jax.tree_util.tree_map(jnp.asarray, policy.params)
     obs_size, action_size = sizes_of(cfg)
+    if "log_std" not in new:  # a student's encoder: PPO's exploration noise starts at the config's
+        new = dict(new, log_std=jnp.full((action_size,), cfg.init_log_std))
     want = jax.eval_shape(lambda k: init_learner(cfg, k, obs_size, action_size, 1).policy, jax.random.PRNGKey(0))
     if jax.tree_util.tree_structure(new) != jax.tree_util.tree_structure(want) or any(
             a.shape != b.shape for a, b in zip(jax.tree.leaves(new), jax.tree.leaves(want))):
@@ -414,6 +436,15 @@ def warm_start_from(policy, cfg: TrainConfig) -> Callable[[Learner], Learner]:
     def apply(learner: Learner) -> Learner:
         return dataclasses.replace(learner, policy=new, opt_policy=tx_p.init(new), obs_stats=stats)
     return apply
+
+
+def _check_same_low_level(policy, cfg: TrainConfig) -> None:
+    """A pulse warm start's policy must act through the very student this run trains over."""
+    low = _low_level_of(cfg)
+    if policy.low is None or policy.low_key != low.key or any(
+            not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(policy.low.params), jax.tree.leaves(low.params))):
+        raise ChatDynError(f"warm start: the policy does not act through the student in low_level ({cfg.low_level}); "
+                           "start from that student (its file) or from a pulse export over it")
 
 
 def config_from_dict(d: dict) -> TrainConfig:

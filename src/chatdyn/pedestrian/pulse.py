@@ -542,6 +542,48 @@ class Student:
     def tree(self) -> dict:
         return self.params
 
+    # -- as the frozen low level of a hierarchical policy (latent.HighLevelEnv, executor.make_actor) --
+    @property
+    def key(self) -> tuple:
+        """The static shape of the prior + decoder as a low level (latent.low_composer)."""
+        return ("pulse", self.nets)
+
+    @property
+    def env(self) -> dict:
+        """The distillation's EnvConfig fields (latent.check_low_level_env)."""
+        return dataclasses.asdict(self.env_config)
+
+    def low_tree(self) -> dict:
+        return {"params": self.params, "stats": self.obs_stats}
+
+
+def student_payload(student: Student) -> tuple[dict, dict]:
+    """(arrays, meta) of a student as stored inside a hierarchical export (`student_from` reads them back)."""
+    payload = {k: student.params[k] for k in ("encoder", "prior", "decoder")}
+    payload["obs_stats"] = normalize.to_stored(student.obs_stats)
+    return payload, {k: student.meta[k] for k in ("format", "config", "env", "teacher", "teacher_task", "iteration")
+                     if k in student.meta}
+
+
+def as_policy(student: Student):
+    """A path follower's student as a hierarchical path policy (executor.Policy): the encoder's mean head is the
+    high level (the residual mu_e on the prior's mean, from the normalised observation), the prior and decoder its
+    frozen low level, so D(p, mu_p + mu_e) is `student_action` and the executor runs it as it runs a PPO-trained
+    `hierarchy='pulse'` policy; ppo.warm_start_from starts such a run from it."""
+    from chatdyn.pedestrian.executor import Policy
+
+    if student.teacher_task != "follow":
+        raise ChatDynError(f"a student of a {student.teacher_task or 'unknown'!r} teacher observes no path; only a "
+                           "path follower's student runs as a path policy (use it as --low-level of a pulse run)")
+    L = student.latent_dim
+    layers = student.params["encoder"]["params"]
+    head = max(layers, key=lambda n: int(n.split("_")[-1]))
+    mean_head = {"kernel": layers[head]["kernel"][:, :L], "bias": layers[head]["bias"][:L]}
+    mlp = {"params": dict(layers, **{head: mean_head})}
+    meta = dict(student.meta, config={"hierarchy": "pulse", "policy_activation": student.activation,
+                                      "latent_dim": L, "env": student.env})
+    return Policy({"mlp": mlp}, student.obs_stats, student.env_config, meta, low=student, activation=student.activation)
+
 
 def save_student(path: str | Path, params, obs_stats, cfg: DistillConfig, env_config: EnvConfig, *,
                  teacher: str = "", teacher_task: str = "", iteration: int = 0, command: str = "") -> Path:
@@ -556,8 +598,6 @@ def save_student(path: str | Path, params, obs_stats, cfg: DistillConfig, env_co
 
 def load_student(path: str | Path) -> Student:
     """A student weight file written by `save_student` (train/distill_pedestrian.py --export)."""
-    from chatdyn.pedestrian.executor import hidden_sizes, mlp_io
-
     path = Path(path)
     if not path.exists():
         raise ChatDynError(f"{path}: no such student file")
@@ -565,6 +605,13 @@ def load_student(path: str | Path) -> Student:
         raw, meta = checkpoint.load_params(path)
     except ChatDynError:
         raise ChatDynError(f"{path}: not a distilled PULSE student (not a weight file)") from None
+    return student_from(raw, meta, str(path))
+
+
+def student_from(raw, meta: dict, path: str) -> Student:
+    """A Student from its stored arrays and meta (a student file's, or the "low" entry of a pulse export)."""
+    from chatdyn.pedestrian.executor import hidden_sizes, mlp_io
+
     if meta.get("format") != FORMAT or not isinstance(raw, dict) or not all(
             k in raw for k in ("encoder", "prior", "decoder", "obs_stats")):
         raise ChatDynError(f"{path}: not a distilled PULSE student (train/distill_pedestrian.py --export writes one)")
@@ -591,4 +638,5 @@ def load_student(path: str | Path) -> Student:
 __all__ = ["DistillConfig", "TINY", "FULL", "CONFIGS", "DistillError", "config_from_dict", "Nets", "nets_of",
            "init_params", "proprio_stats", "gaussian_kl", "prior_dist", "posterior", "decode", "student_action",
            "prior_decode", "distill_loss", "load_teacher", "teacher_env", "DistillState", "Distiller", "make_distill",
-           "restore_checkpoint_file", "Student", "save_student", "load_student", "LOG_SIGMA_RANGE"]
+           "restore_checkpoint_file", "Student", "student_payload", "as_policy", "save_student", "load_student",
+           "student_from", "LOG_SIGMA_RANGE"]
