@@ -51,6 +51,7 @@ def main(argv=None) -> int:
     from chatdyn.errors import ChatDynError
     from chatdyn.pedestrian import pulse
     from chatdyn.rl import checkpoint
+    from chatdyn.rl.loop import JsonLines
     from chatdyn.rl.overrides import apply_overrides
 
     enable_compile_cache()  # a resumed call on a warm machine loads the iteration's compile from disk
@@ -65,16 +66,7 @@ def main(argv=None) -> int:
         ap.error(str(e))
     except ValueError as e:  # the env's checks of its config's words
         ap.error(f"teacher env config: {e}")
-    if args.log:
-        args.log.parent.mkdir(parents=True, exist_ok=True)
-    logf = open(args.log, "a") if args.log else None
-
-    def log(m):
-        line = json.dumps(m)
-        print(line, flush=True)
-        if logf:
-            logf.write(line + "\n")
-            logf.flush()
+    log = JsonLines(args.log)
 
     resumed = checkpoint.latest_step(args.ckpt)
     print(f"config {args.config}: {cfg.num_envs} envs x {cfg.rollout_len} steps, latent {cfg.latent_dim}, encoder "
@@ -88,8 +80,7 @@ def main(argv=None) -> int:
     except ChatDynError as e:
         ap.error(str(e))
     finally:
-        if logf:
-            logf.close()
+        log.close()
     command = "python train/distill_pedestrian.py " + " ".join(sys.argv[1:] if argv is None else argv)
     if args.export:
         distiller.export(args.export, state, command=command)

@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
@@ -99,6 +98,7 @@ def main(argv=None) -> int:
     from chatdyn.errors import ChatDynError
     from chatdyn.pedestrian import ppo
     from chatdyn.rl import checkpoint, normalize
+    from chatdyn.rl.loop import JsonLines
     from chatdyn.rl.overrides import apply_overrides
 
     par.init_distributed(args.distributed or None)
@@ -158,16 +158,7 @@ def main(argv=None) -> int:
         ap.error(str(e))
     except ValueError as e:  # the env's checks of its config's words (init_sampling, path_start_speed, pd_offset, ...)
         ap.error(f"env config: {e}")
-    if args.log:
-        args.log.parent.mkdir(parents=True, exist_ok=True)
-    logf = open(args.log, "a") if args.log else None
-
-    def log(m):
-        line = json.dumps(m)
-        print(line, flush=True)
-        if logf:
-            logf.write(line + "\n")
-            logf.flush()
+    log = JsonLines(args.log)
 
     warm = None
     if args.init_policy is not None:
@@ -186,6 +177,7 @@ def main(argv=None) -> int:
              "from scratch"), flush=True)
     learner, history = trainer.train(jax.random.PRNGKey(cfg.seed), ckpt_dir=str(args.ckpt), minutes=args.minutes,
                                      iterations=args.iterations, log=log, keep=args.keep, warm_start=warm)
+    log.close()
     print(f"done: iteration {int(learner.iteration)} after {time.time() - t0:.0f} s on {jax.devices()[0]}", flush=True)
     if args.export and jax.process_index() == 0:
         from chatdyn.pedestrian import latent

@@ -30,7 +30,6 @@ any device count.
 from __future__ import annotations
 
 import dataclasses
-import time
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Any, Callable
@@ -47,6 +46,7 @@ from chatdyn.pedestrian import features as Fe
 from chatdyn.pedestrian.env import (EnvConfig, PedestrianEnv, env_config_from_dict, make_env, select_state,
                                    where_batch)
 from chatdyn.rl import checkpoint, normalize
+from chatdyn.rl.loop import run_iterations
 from chatdyn.rl.networks import make_mlp
 
 
@@ -267,28 +267,17 @@ class Trainer:
         k_env = jax.random.fold_in(learner.key, int(learner.iteration))
         env_state, hist = self.init_envs(k_env)
         learner = par.replicate(learner, self.mesh)
-        start, done_iters, history = time.time(), 0, []
-        while True:
-            if iterations is not None and done_iters >= iterations:
-                break
-            if minutes is not None and time.time() - start > 60 * minutes:
-                break
+
+        def step(carry):
+            learner, env_state, hist = carry
             learner, env_state, hist, metrics = self.iteration(learner, env_state, hist)
-            done_iters += 1
-            m = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            m["iteration"] = int(learner.iteration)
-            m["wall_s"] = time.time() - start
-            history.append(m)
-            if log:
-                log(m)
-            bad = [k for k in LOSS_KEYS if k in m and not np.isfinite(m[k])]
-            if bad:
-                raise TrainingError(f"iteration {m['iteration']}: non-finite {', '.join(bad)}; "
-                                    f"the last checkpoint in {ckpt_dir} is the last good state")
-            if ckpt_dir and int(learner.iteration) % cfg.checkpoint_every == 0:
-                self.save(ckpt_dir, learner, keep)
-        if ckpt_dir and done_iters and int(learner.iteration) % cfg.checkpoint_every:
-            self.save(ckpt_dir, learner, keep)
+            return (learner, env_state, hist), metrics
+
+        save = (lambda c: self.save(ckpt_dir, c[0], keep)) if ckpt_dir else None
+        (learner, _, _), history = run_iterations(
+            step, (learner, env_state, hist), iteration_of=lambda c: c[0].iteration, save=save,
+            every=cfg.checkpoint_every, finite_keys=LOSS_KEYS, error=TrainingError, minutes=minutes,
+            iterations=iterations, log=log, where=ckpt_dir)
         return learner, history
 
 

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -35,13 +34,13 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from chatdyn.errors import ChatDynError
 from chatdyn.pedestrian import features as Fe
 from chatdyn.pedestrian.env import EnvConfig, env_config_from_dict, select_state
 from chatdyn.rl import checkpoint, normalize
+from chatdyn.rl.loop import run_iterations
 from chatdyn.rl.networks import ACTIVATIONS, make_mlp
 
 LOG_SIGMA_RANGE = (-5.0, 2.0)  # std in [0.007, 7.4]: keeps exp() and the KL's 1/sigma^2 finite
@@ -334,28 +333,16 @@ class Distiller:
         if ckpt_dir and checkpoint.latest_step(ckpt_dir) is not None:
             state = self.restore(ckpt_dir)
         env_state = self.init_envs(jax.random.fold_in(state.key, int(state.iteration)))
-        start, done_iters, history = time.time(), 0, []
-        while True:
-            if iterations is not None and done_iters >= iterations:
-                break
-            if minutes is not None and time.time() - start > 60 * minutes:
-                break
-            state, env_state, metrics = self.iteration(state, env_state)
-            done_iters += 1
-            m = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            m["iteration"] = int(state.iteration)
-            m["wall_s"] = time.time() - start
-            history.append(m)
-            if log:
-                log(m)
-            bad = [k for k in METRIC_KEYS if not np.isfinite(m[k])]
-            if bad:
-                raise DistillError(f"iteration {m['iteration']}: non-finite {', '.join(bad)}; the last checkpoint "
-                                   f"in {ckpt_dir} is the last good state")
-            if ckpt_dir and int(state.iteration) % cfg.checkpoint_every == 0:
-                self.save(ckpt_dir, state, keep)
-        if ckpt_dir and done_iters and int(state.iteration) % cfg.checkpoint_every:
-            self.save(ckpt_dir, state, keep)
+
+        def step(carry):
+            state, env_state, metrics = self.iteration(*carry)
+            return (state, env_state), metrics
+
+        save = (lambda c: self.save(ckpt_dir, c[0], keep)) if ckpt_dir else None
+        (state, _), history = run_iterations(
+            step, (state, env_state), iteration_of=lambda c: c[0].iteration, save=save, every=cfg.checkpoint_every,
+            finite_keys=METRIC_KEYS, error=DistillError, minutes=minutes, iterations=iterations, log=log,
+            where=ckpt_dir)
         return state, history
 
     def export(self, path: str | Path, state: DistillState, command: str = "") -> Path:
