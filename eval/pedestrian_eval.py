@@ -520,6 +520,10 @@ def markdown(result: dict) -> str:
                      f"{fmt(r['FID'], 2)} | {fmt(r['Div'], 2)} | {fmt(r['l-FID'], 2)} | {fmt(r['l-Div'], 2)} |")
     for name, ef in PAPER_EF.items():
         lines.append(f"| {name} | {ef:.3f} | | | | | | |")
+    controls = [f"{n}: {r['control']} (`{r['weights']}`)" for n, r in result["methods"].items()
+                if r is not None and r.get("control")]
+    if controls:
+        lines += ["", "Control: " + "; ".join(controls) + "."]
     ci_rows = [(n, r) for n, r in result["methods"].items() if r is not None and r.get("ci95")]
     if ci_rows:
         lines += ["", "95 % intervals over the held-out paths (see `intervals`: BCa bootstrap over paths for E_f, "

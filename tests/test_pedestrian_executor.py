@@ -233,6 +233,7 @@ def test_pedestrian_eval_tiny(tiny_policy, tmp_path):
     md = out.with_suffix(".md").read_text()
     assert "| Method | E_f (m)" in md and "not trained" in md and "by their mean speed" in md
     assert "Where E_f comes from" in md and "| start 1-2 m/s |" in md and "Planner's pedestrian paths: 3" in md
+    assert f"Control: ours (PPO + AMP): direct PD targets (`{weights}`)." in md
     lo, hi = ours["ci95"]["E_f"]
     assert lo <= ours["E_f"] + 1e-9 and ours["E_f"] <= hi + 1e-9 and "95 % intervals" in md
     # the executor's figures: fallen paths simulated again (executor.RETRIES times by default)

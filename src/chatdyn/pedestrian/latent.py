@@ -219,6 +219,6 @@ def low_level_payload(low: LowLevel) -> dict:
     return {"policy": low.params, "obs_stats": normalize.to_stored(low.obs_stats)}
 
 
-__all__ = ["HIERARCHIES", "LOW_LEVEL_HIERARCHIES", "low_composer", "unit", "sample_z", "low_obs", "LowLevel", "compose_action", "SkillEnv", "HighLevelEnv",
-           "skill_base_config", "LOW_LEVEL_ENV_FIELDS", "check_low_level_env", "load_low_level", "low_level_from",
-           "low_level_payload"]
+__all__ = ["HIERARCHIES", "LOW_LEVEL_HIERARCHIES", "low_composer", "unit", "sample_z", "low_obs", "LowLevel",
+           "compose_action", "SkillEnv", "HighLevelEnv", "skill_base_config", "LOW_LEVEL_ENV_FIELDS",
+           "check_low_level_env", "load_low_level", "low_level_from", "low_level_payload"]
