@@ -55,7 +55,7 @@ def test_a_follower_student_runs_as_a_hierarchical_policy(tmp_path):
 
 def test_an_imitators_student_is_no_path_policy_and_bad_kinds_are_refused(tmp_path):
     f = _student_file(tmp_path / "imit.msgpack", teacher_task="imitate")
-    with pytest.raises(ChatDynError, match="observes no path"):
+    with pytest.raises(ChatDynError, match=r"imit\.msgpack: a student of a 'imitate' teacher observes no path"):
         executor.load_policy(f)
     with pytest.raises(ChatDynError, match="'vae'"):
         latent.low_composer(("vae",))

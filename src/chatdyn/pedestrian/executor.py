@@ -170,8 +170,9 @@ def load_policy(path: str | Path) -> Policy:
                       low, cfg.get("policy_activation", "relu"))
     raw, meta = checkpoint.load_params(path)
     if meta.get("format") == pulse.FORMAT:  # a path follower's distilled student: its encoder is the high level
+        student = pulse.student_from(raw, meta, str(path))  # its errors name the file
         try:
-            return pulse.as_policy(pulse.student_from(raw, meta, str(path)))
+            return pulse.as_policy(student)
         except ChatDynError as e:
             raise ChatDynError(f"{path}: {e}") from None
     if "policy" not in raw or "obs_stats" not in raw:
