@@ -98,3 +98,17 @@ def test_checkpoint_compact_stores_moments_in_bfloat16(tmp_path):
     for a, b in zip(jax.tree_util.tree_leaves(nu), jax.tree_util.tree_leaves(nu_got)):
         assert np.asarray(b).dtype == np.float32 and np.all(np.asarray(b) > 0)
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-2)
+
+
+def test_read_header_tells_checkpoints_from_weight_files(tmp_path):
+    state = {"w": jnp.ones((2, 3))}
+    checkpoint.save(tmp_path / "ck", 7, state, config={"lr": 0.1}, extra={"obs_size": 5})
+    ck = checkpoint.read_header(tmp_path / "ck" / "ckpt_000000007.msgpack")
+    assert ck["checkpoint"] and ck["config"]["lr"] == 0.1 and ck["extra"] == {"obs_size": 5}
+    w = checkpoint.save_params(tmp_path / "w.msgpack", state, meta={"format": "x"})
+    assert checkpoint.read_header(w) == {"checkpoint": False, "config": {}, "meta": {"format": "x"}, "extra": {}}
+    with pytest.raises(checkpoint.CheckpointError, match="no such policy file"):
+        checkpoint.read_header(tmp_path / "none.msgpack", "policy file")
+    (tmp_path / "junk.msgpack").write_bytes(b"\xc1 not msgpack")
+    with pytest.raises(checkpoint.CheckpointError, match="junk.msgpack: not a msgpack policy file"):
+        checkpoint.read_header(tmp_path / "junk.msgpack", "policy file")

@@ -148,17 +148,10 @@ def _env_config_from(cfg: dict) -> EnvConfig:
 def load_policy(path: str | Path) -> Policy:
     """A weight file written by train_pedestrian.py --export, or a full training checkpoint."""
     path = Path(path)
-    if not path.exists():
-        raise ChatDynError(f"{path}: no such pedestrian policy file")
-    import flax.serialization
-
-    try:
-        payload = flax.serialization.msgpack_restore(path.read_bytes())
-    except Exception as e:
-        raise ChatDynError(f"{path}: not a msgpack policy file ({type(e).__name__})") from None
+    header = checkpoint.read_header(path, "pedestrian policy file")
     from chatdyn.pedestrian import latent, pulse
 
-    if "state" in payload:  # a training checkpoint: rebuild the trainer's state layout from its config
+    if header["checkpoint"]:  # a training checkpoint: rebuild the trainer's state layout from its config
         from chatdyn.pedestrian import ppo
 
         learner, step, cfg, _ = ppo.restore_checkpoint_file(path)

@@ -26,7 +26,6 @@ so the student sees exactly the inputs the teacher saw.
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -224,20 +223,11 @@ def _refuse_hierarchical(where, cfg: dict, low=None) -> None:
 def load_teacher(path: str | Path):
     """(executor.Policy, task) of a teacher file: an export (train_pedestrian.py --export) or a training
     checkpoint of a direct-PD run; task "imitate" (a motion imitator) or "follow" (a path follower)."""
-    import flax.serialization
-
     from chatdyn.pedestrian import executor
 
     path = Path(path)
-    if not path.exists():
-        raise ChatDynError(f"{path}: no such teacher file")
-    try:
-        payload = flax.serialization.msgpack_restore(path.read_bytes())
-    except Exception as e:
-        raise ChatDynError(f"{path}: not a msgpack policy file ({type(e).__name__})") from None
-    if not isinstance(payload, dict):
-        raise ChatDynError(f"{path}: not a policy file")
-    if "state" in payload:  # a training checkpoint: its learner, layout rebuilt from its config
+    header = checkpoint.read_header(path, "policy file")
+    if header["checkpoint"]:  # a training checkpoint: its learner, layout rebuilt from its config
         from chatdyn.pedestrian import ppo
 
         cfg, _ = checkpoint.read_config(path)
@@ -246,10 +236,7 @@ def load_teacher(path: str | Path):
         learner, step, cfg, _ = ppo.restore_checkpoint_file(path)
         return executor.Policy(learner.policy, learner.obs_stats, env_config_from_dict(cfg.get("env") or {}),
                                {"config": cfg, "iteration": step}), task
-    try:
-        meta = json.loads(payload.get("meta", "{}"))
-    except (TypeError, ValueError):
-        meta = {}
+    meta = header["meta"]
     cfg = meta.get("config") or {}
     if meta.get("format") == FORMAT:
         raise ChatDynError(f"{path}: a distilled PULSE student, not a teacher policy")
@@ -483,10 +470,8 @@ def restore_checkpoint_file(path: str | Path) -> tuple[DistillState, int, dict, 
     the widths its extra records (no teacher or env needed: e.g. to export a checkpoint)."""
     cfg_dict, _ = checkpoint.read_config(path)
     cfg = config_from_dict(cfg_dict)
-    import flax.serialization
-
     try:
-        extra = json.loads(flax.serialization.msgpack_restore(Path(path).read_bytes()).get("extra", "{}"))
+        extra = checkpoint.read_header(path, "distillation checkpoint")["extra"]
         obs_size, action_size = int(extra["obs_size"]), int(extra["action_size"])
     except Exception:
         raise ChatDynError(f"{path}: not a PULSE distillation checkpoint") from None

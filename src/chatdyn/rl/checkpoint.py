@@ -129,6 +129,29 @@ def restore(directory: str | os.PathLike, template: Any, step: int | None = None
     return restore_file(directory / f"ckpt_{step:09d}.msgpack", template)
 
 
+def read_header(path: str | os.PathLike, what: str = "weight file") -> dict:
+    """The JSON parts of a training checkpoint or a weight file, its arrays left as stored: {"checkpoint": True
+    for a `save` file (it has "state"), "config", "meta", "extra"}; a missing or non-msgpack file names `what`."""
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such {what}")
+    try:
+        payload = flax.serialization.msgpack_restore(path.read_bytes())
+    except Exception as e:
+        raise CheckpointError(f"{path}: not a msgpack {what} ({type(e).__name__})") from None
+    if not isinstance(payload, dict):
+        raise CheckpointError(f"{path}: not a {what}")
+
+    def part(key: str) -> dict:
+        try:
+            d = json.loads(payload.get(key, "{}"))
+        except (TypeError, ValueError):
+            return {}
+        return d if isinstance(d, dict) else {}
+
+    return {"checkpoint": "state" in payload, "config": part("config"), "meta": part("meta"), "extra": part("extra")}
+
+
 def read_config(path: str | os.PathLike) -> tuple[dict, int]:
     """(config, step) stored in one checkpoint file, without a template."""
     path = Path(path)
