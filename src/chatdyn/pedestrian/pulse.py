@@ -55,6 +55,8 @@ class DistillConfig:
     epochs: int = 4
     minibatches: int = 8
     learning_rate: float = 5e-4
+    # PULSE's value, on a per-joint sum; our action MSE is a per-joint mean, so 0.01 weighs the KL 28x more: on
+    # the CPU distillation of 2441 (session 30) the posterior stayed at std 0.95 and the student fell; use 5e-4
     kl_weight: float = 0.01
     latent_dim: int = 32
     encoder_hidden: tuple[int, ...] = (512, 256)
