@@ -45,6 +45,9 @@ Any weight file written by `train/train_pedestrian.py --export`, or a training c
   mirror there, so their signed means are 0): a lopsided gait shows as a signed offset. Fall contexts
   (fall_contexts): each fall by what its path asked in the second before it (start, speed change,
   turn, fast, walking), with path index and frame in the JSON to replay it.
+* Along and across the path (track_split): E_f of upright frames split into the signed along-track error
+  (behind or ahead of the timed point, and the lag in s it means) and the cross-track distance, by the path's
+  own speed at the frame: a policy that trails its path and one that wanders off it look alike in E_f.
 """
 
 from __future__ import annotations
@@ -83,6 +86,8 @@ STEP_HYSTERESIS = 0.03  # m: the fore-aft gap between the feet must pass +-3 cm 
 GAIT_BINS = (0.3, 1.0, 1.5, 2.5, float("inf"))
 POSTURE_BINS = (0.3, 1.0, 1.5, 2.0, 2.5, float("inf"))  # m/s of a frame's root speed
 POSTURE_HALF = 5  # frames either side: the root's travel over a third of a second (one step) gives its direction
+TRACK_WINDOW = 90  # frames either side of a frame's own time within which its nearest path point is sought
+TRACK_BINS = (0.0, 0.3, 1.0, 1.5, 2.5, float("inf"))  # m/s of the path's own speed at a frame
 FEATURE_GROUPS = {"kinetic_h": slice(0, 15), "kinetic_v": slice(15, 30), "acceleration": slice(30, 45)}
 
 
@@ -254,6 +259,48 @@ def path_distance(points: np.ndarray, path: np.ndarray) -> np.ndarray:
     t = np.clip(np.einsum("tld,ld->tl", points[:, None] - a[None], ab) / L2, 0, 1)
     proj = a[None] + t[..., None] * ab[None]
     return np.min(np.linalg.norm(points[:, None] - proj, axis=-1), axis=1)
+
+
+def along_track(points: np.ndarray, path: np.ndarray, window: int = TRACK_WINDOW) -> np.ndarray:
+    """Signed along-track error (T,) of points (T, 2) against a timed path (T, 2): the arc length of each
+    point's nearest path point minus that of the path point of its own time (- behind, + ahead).
+
+    The nearest point is sought within `window` frames of the point's own time, so a path that doubles
+    back or stops and starts again does not send the projection to another pass over the same place."""
+    T = len(path)
+    if T < 2:
+        return np.zeros(T)
+    seg = path[1:] - path[:-1]
+    seg_len = np.linalg.norm(seg, axis=-1)
+    arc = np.concatenate([[0.0], np.cumsum(seg_len)])
+    idx = np.clip(np.arange(T)[:, None] + np.arange(-window, window)[None], 0, T - 2)  # (T, 2 window) segments
+    u = np.clip(np.einsum("twd,twd->tw", points[:, None] - path[idx], seg[idx]) / np.maximum(seg_len[idx] ** 2, 1e-12),
+                0, 1)
+    dist = np.linalg.norm(points[:, None] - (path[idx] + u[..., None] * seg[idx]), axis=-1)
+    k = np.argmin(dist, axis=1)
+    rows = np.arange(T)
+    return arc[idx[rows, k]] + u[rows, k] * seg_len[idx[rows, k]] - arc
+
+
+def track_split(root: np.ndarray, paths: np.ndarray, ok: np.ndarray) -> list[dict]:
+    """E_f split into along-track and cross-track parts per TRACK_BINS bin of the path's own speed, over
+    upright frames (`ok`): frames, E_f, mean signed along-track error (- behind), mean absolute along-track
+    error, mean cross-track distance (the E_path of those frames), and the lag in s (minus the signed
+    along-track error over the bin's mean path speed; none below 0.3 m/s, where a lag in time means little).
+    A policy that keeps to the path but trails it shows a large along-track and a small cross-track part."""
+    rows = []
+    for r, p, k in zip(root, paths, ok):
+        speed = np.linalg.norm(np.gradient(p, axis=0), axis=-1) * FPS
+        rows.append(np.stack([speed, np.linalg.norm(r - p, axis=-1), along_track(r, p), path_distance(r, p)], -1)[k])
+    samples = np.concatenate(rows) if rows else np.zeros((0, 4))
+    out = []
+    for lo, hi in zip(TRACK_BINS[:-1], TRACK_BINS[1:]):
+        s = samples[(samples[:, 0] >= lo) & (samples[:, 0] < hi)]
+        mean = (lambda c: float(c.mean())) if len(s) else (lambda c: None)
+        lag = float(-s[:, 2].mean() / s[:, 0].mean()) if len(s) and lo >= 0.3 else None
+        out.append({"lo": lo, "hi": hi, "frames": int(len(s)), "E_f": mean(s[:, 1]), "along_m": mean(s[:, 2]),
+                    "abs_along_m": mean(np.abs(s[:, 2])), "cross_m": mean(s[:, 3]), "lag_s": lag})
+    return out
 
 
 def _quat_to_mat(q: np.ndarray) -> np.ndarray:
@@ -460,7 +507,7 @@ def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx",
     foot = foot_contact_summary([foot_contact_samples(rec["xpos"][:, :n], rec["xquat"][:, :n], upright)])
     gait = gait_summary(gait_samples(rec["xpos"][:, :n], upright))
     posture = posture_summary(posture_samples(rec["qpos"][:, :n], upright))
-    return {"foot": foot, "gait": gait, "posture": posture, "fall_contexts": fall_contexts(paths, rec["fell"][:, :n]),
+    return {"foot": foot, "gait": gait, "posture": posture, "track": track_split(root, paths, upright), "fall_contexts": fall_contexts(paths, rec["fell"][:, :n]),
             "E_f": float(ef.mean()), "E_path": float(ep.mean()), "E_f_no_fall": float(ef[~fell].mean()) if (~fell).any()
             else float("nan"), "fall_rate": float(fell.mean()), "paths": int(len(paths)), "frames": int(n),
             "finite": finite, "by_speed": by_speed(paths, ef, fell), "budget": error_budget(paths, ef, fell),
@@ -593,6 +640,15 @@ def markdown(result: dict) -> str:
                                                                if r is not None]:
         if g:
             lines.append(f"| {name} | {posture_cells(g)} |")
+    tracks = [(n, r["track"]) for n, r in result["methods"].items() if r is not None and r.get("track")]
+    if tracks:
+        lines += ["", "Along and across the path (held-out paths, upright frames, by the path's own speed at the frame: "
+                      "E_f; signed along-track error, - behind; its mean absolute value; cross-track distance; all "
+                      "in m; lag in s; frames; see track_split):", "", *_speed_bin_header(TRACK_BINS)]
+        for name, t in tracks:
+            lines.append(f"| {name} | " + " | ".join(
+                f"{fmt(b['E_f'])}; {fmt(b['along_m'])} / {fmt(b['abs_along_m'])}, {fmt(b['cross_m'])}; "
+                f"{fmt(b['lag_s'], 2)} s ({b['frames']})" if b["frames"] else "—" for b in t) + " |")
     lines += ["", "Held-out paths by their mean speed (falls / paths, E_f in m):", "",
               *_speed_bin_header(SPEED_BINS)]
     for name, r in result["methods"].items():

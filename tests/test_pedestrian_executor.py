@@ -244,6 +244,32 @@ def test_pedestrian_eval_tiny(tiny_policy, tmp_path):
     assert "retried" in planned and "The executor's figures" in md
 
 
+def test_track_split_on_a_trailing_walker():
+    import pedestrian_eval as pe
+
+    T = 300
+    t = np.arange(T) / pe.FPS
+    path = np.stack([1.2 * t, np.zeros(T)], -1)  # 1.2 m/s along x
+    root = path + np.array([-0.24, 0.1])  # 0.2 s behind, 0.1 m to the side
+    along = pe.along_track(root, path)
+    np.testing.assert_allclose(along[6:], -0.24, atol=1e-9)
+    np.testing.assert_allclose(along[:6], -np.arange(6) * 0.04, atol=1e-9)  # no path behind its start
+    bins = pe.track_split(root[None], path[None], np.ones((1, T), bool))
+    walk = bins[pe.TRACK_BINS.index(1.0)]
+    assert walk["frames"] == T and walk["lag_s"] == pytest.approx(0.2, abs=0.01)
+    assert walk["cross_m"] == pytest.approx(0.1, abs=0.01) and walk["E_f"] == pytest.approx(np.hypot(0.24, 0.1), abs=1e-6)
+    assert all(b["frames"] == 0 for b in bins if b is not walk)
+    # out and back along the same line: within the window the walker is matched to its own pass, not the other one
+    back = np.concatenate([path[:150], path[149::-1]])
+    lead = back[np.minimum(np.arange(T) + 6, T - 1)]  # 0.2 s ahead of the timed point
+    a = pe.along_track(lead, back, window=30)
+    assert np.all(a[170:290] > 0.2)
+    # only upright frames count
+    ok = np.zeros((1, T), bool)
+    ok[0, :30] = True
+    assert sum(b["frames"] for b in pe.track_split(root[None], path[None], ok)) == 30
+
+
 def test_eval_metrics_on_known_inputs():
     import pedestrian_eval as pe
 

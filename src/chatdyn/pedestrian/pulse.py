@@ -54,10 +54,11 @@ class DistillConfig:
     rollout_len: int = 32
     epochs: int = 4
     minibatches: int = 8
-    learning_rate: float = 5e-4
-    # PULSE's value, on a per-joint sum; our action MSE is a per-joint mean, so 0.01 weighs the KL 28x more: on
-    # the CPU distillation of 2441 (session 30) the posterior stayed at std 0.95 and the student fell; use 5e-4
-    kl_weight: float = 0.01
+    # 2e-4 beat 5e-4 on the CPU distillation of 2441 (session 30) and ran on the GPU (session 31)
+    learning_rate: float = 2e-4
+    # PULSE uses 0.01 on a per-joint sum; our action MSE is a per-joint mean, so 0.01 weighs the KL 28x more: on
+    # the CPU distillation of 2441 (session 30) the posterior stayed at std 0.95 and the student fell
+    kl_weight: float = 5e-4
     latent_dim: int = 32
     encoder_hidden: tuple[int, ...] = (512, 256)
     prior_hidden: tuple[int, ...] = (512, 256)
