@@ -507,7 +507,8 @@ def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx",
     foot = foot_contact_summary([foot_contact_samples(rec["xpos"][:, :n], rec["xquat"][:, :n], upright)])
     gait = gait_summary(gait_samples(rec["xpos"][:, :n], upright))
     posture = posture_summary(posture_samples(rec["qpos"][:, :n], upright))
-    return {"foot": foot, "gait": gait, "posture": posture, "track": track_split(root, paths, upright), "fall_contexts": fall_contexts(paths, rec["fell"][:, :n]),
+    return {"foot": foot, "gait": gait, "posture": posture, "track": track_split(root, paths, upright),
+            "fall_contexts": fall_contexts(paths, rec["fell"][:, :n]),
             "E_f": float(ef.mean()), "E_path": float(ep.mean()), "E_f_no_fall": float(ef[~fell].mean()) if (~fell).any()
             else float("nan"), "fall_rate": float(fell.mean()), "paths": int(len(paths)), "frames": int(n),
             "finite": finite, "by_speed": by_speed(paths, ef, fell), "budget": error_budget(paths, ef, fell),
@@ -642,9 +643,9 @@ def markdown(result: dict) -> str:
             lines.append(f"| {name} | {posture_cells(g)} |")
     tracks = [(n, r["track"]) for n, r in result["methods"].items() if r is not None and r.get("track")]
     if tracks:
-        lines += ["", "Along and across the path (held-out paths, upright frames, by the path's own speed at the frame: "
-                      "E_f; signed along-track error, - behind; its mean absolute value; cross-track distance; all "
-                      "in m; lag in s; frames; see track_split):", "", *_speed_bin_header(TRACK_BINS)]
+        lines += ["", "Along and across the path (held-out paths, upright frames, by the path's own speed at the "
+                      "frame: E_f; signed along-track error, - behind; its mean absolute value; cross-track distance; "
+                      "all in m; lag in s; frames; see track_split):", "", *_speed_bin_header(TRACK_BINS)]
         for name, t in tracks:
             lines.append(f"| {name} | " + " | ".join(
                 f"{fmt(b['E_f'])}; {fmt(b['along_m'])} / {fmt(b['abs_along_m'])}, {fmt(b['cross_m'])}; "

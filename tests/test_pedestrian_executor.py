@@ -257,7 +257,8 @@ def test_track_split_on_a_trailing_walker():
     bins = pe.track_split(root[None], path[None], np.ones((1, T), bool))
     walk = bins[pe.TRACK_BINS.index(1.0)]
     assert walk["frames"] == T and walk["lag_s"] == pytest.approx(0.2, abs=0.01)
-    assert walk["cross_m"] == pytest.approx(0.1, abs=0.01) and walk["E_f"] == pytest.approx(np.hypot(0.24, 0.1), abs=1e-6)
+    assert walk["cross_m"] == pytest.approx(0.1, abs=0.01)
+    assert walk["E_f"] == pytest.approx(np.hypot(0.24, 0.1), abs=1e-6)
     assert all(b["frames"] == 0 for b in bins if b is not walk)
     # out and back along the same line: within the window the walker is matched to its own pass, not the other one
     back = np.concatenate([path[:150], path[149::-1]])
