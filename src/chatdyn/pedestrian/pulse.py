@@ -57,8 +57,9 @@ class DistillConfig:
     # 2e-4 beat 5e-4 on the CPU distillation of 2441 (session 30) and ran on the GPU (session 31)
     learning_rate: float = 2e-4
     # PULSE uses 0.01 on a per-joint sum; our action MSE is a per-joint mean, so 0.01 weighs the KL 28x more: on
-    # the CPU distillation of 2441 (session 30) the posterior stayed at std 0.95 and the student fell
-    kl_weight: float = 5e-4
+    # the CPU distillation of 2441 (session 30) the posterior stayed at std 0.95 and the student fell. 5e-4 left a
+    # noisy latent (std 0.14) and a student 0.24 m off its paths; 1e-4 (std 0.07) took it to 0.14 m (session 31)
+    kl_weight: float = 1e-4
     latent_dim: int = 32
     encoder_hidden: tuple[int, ...] = (512, 256)
     prior_hidden: tuple[int, ...] = (512, 256)
