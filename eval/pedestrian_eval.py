@@ -282,16 +282,17 @@ def along_track(points: np.ndarray, path: np.ndarray, window: int = TRACK_WINDOW
     return arc[idx[rows, k]] + u[rows, k] * seg_len[idx[rows, k]] - arc
 
 
-def track_split(root: np.ndarray, paths: np.ndarray, ok: np.ndarray) -> list[dict]:
+def track_split(root: np.ndarray, paths: np.ndarray, ok: np.ndarray, ef: np.ndarray, ep: np.ndarray) -> list[dict]:
     """E_f split into along-track and cross-track parts per TRACK_BINS bin of the path's own speed, over
-    upright frames (`ok`): frames, E_f, mean signed along-track error (- behind), mean absolute along-track
-    error, mean cross-track distance (the E_path of those frames), and the lag in s (minus the signed
-    along-track error over the bin's mean path speed; none below 0.3 m/s, where a lag in time means little).
+    upright frames (`ok`), given the per-frame E_f `ef` and cross-track distance `ep` (path_distance), all
+    (paths, T): frames, E_f, mean signed along-track error (- behind), mean absolute along-track error, mean
+    cross-track distance (the E_path of those frames), and the lag in s (minus the signed along-track error over
+    the bin's mean path speed; none below 0.3 m/s, where a lag in time means little).
     A policy that keeps to the path but trails it shows a large along-track and a small cross-track part."""
     rows = []
-    for r, p, k in zip(root, paths, ok):
+    for r, p, k, e, d in zip(root, paths, ok, ef, ep):
         speed = np.linalg.norm(np.gradient(p, axis=0), axis=-1) * FPS
-        rows.append(np.stack([speed, np.linalg.norm(r - p, axis=-1), along_track(r, p), path_distance(r, p)], -1)[k])
+        rows.append(np.stack([speed, e, along_track(r, p), d], -1)[k])
     samples = np.concatenate(rows) if rows else np.zeros((0, 4))
     out = []
     for lo, hi in zip(TRACK_BINS[:-1], TRACK_BINS[1:]):
@@ -507,7 +508,7 @@ def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx",
     foot = foot_contact_summary([foot_contact_samples(rec["xpos"][:, :n], rec["xquat"][:, :n], upright)])
     gait = gait_summary(gait_samples(rec["xpos"][:, :n], upright))
     posture = posture_summary(posture_samples(rec["qpos"][:, :n], upright))
-    return {"foot": foot, "gait": gait, "posture": posture, "track": track_split(root, paths, upright),
+    return {"foot": foot, "gait": gait, "posture": posture, "track": track_split(root, paths, upright, ef, ep),
             "fall_contexts": fall_contexts(paths, rec["fell"][:, :n]),
             "E_f": float(ef.mean()), "E_path": float(ep.mean()), "E_f_no_fall": float(ef[~fell].mean()) if (~fell).any()
             else float("nan"), "fall_rate": float(fell.mean()), "paths": int(len(paths)), "frames": int(n),

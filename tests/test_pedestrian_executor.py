@@ -254,7 +254,8 @@ def test_track_split_on_a_trailing_walker():
     along = pe.along_track(root, path)
     np.testing.assert_allclose(along[6:], -0.24, atol=1e-9)
     np.testing.assert_allclose(along[:6], -np.arange(6) * 0.04, atol=1e-9)  # no path behind its start
-    bins = pe.track_split(root[None], path[None], np.ones((1, T), bool))
+    ef, ep = np.linalg.norm(root - path, axis=-1)[None], pe.path_distance(root, path)[None]
+    bins = pe.track_split(root[None], path[None], np.ones((1, T), bool), ef, ep)
     walk = bins[pe.TRACK_BINS.index(1.0)]
     assert walk["frames"] == T and walk["lag_s"] == pytest.approx(0.2, abs=0.01)
     assert walk["cross_m"] == pytest.approx(0.1, abs=0.01)
@@ -268,7 +269,7 @@ def test_track_split_on_a_trailing_walker():
     # only upright frames count
     ok = np.zeros((1, T), bool)
     ok[0, :30] = True
-    assert sum(b["frames"] for b in pe.track_split(root[None], path[None], ok)) == 30
+    assert sum(b["frames"] for b in pe.track_split(root[None], path[None], ok, ef, ep)) == 30
 
 
 def test_eval_metrics_on_known_inputs():

@@ -7,7 +7,7 @@
 # pedestrian_gpu_run.sh with the student carried (train/checkpoints/... is git-ignored):
 #   CKPT_SRC=/nonexistent TRAIN_ARGS="--hierarchy pulse --low-level S --init-policy S --set policy_hidden=512,256
 #     --set policy_activation=silu ..." bash eval/results/pedestrian_gpu_run.sh 8
-# A call sends at most 64 MiB: tracked ~34 MiB + .whl 23 + .pedclips 5.5. A call that carries a distillation
+# A call sends at most 64 MiB: tracked ~36 MiB + .whl 23 + .pedclips 5.5. A call that carries a distillation
 # checkpoint or the student needs train/checkpoints/pedestrian_startspeed/ckpt_000002441.msgpack (10 MB) moved out of
 # the tree; one that carries the student and a pulse checkpoint also eval/results/pedestrian_baseline_no_amp.msgpack
 # and eval/results/vehicle_ablation_gpu_s9/ (session 31; put them back after the call, or `git checkout -- PATHS`).
