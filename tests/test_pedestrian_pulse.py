@@ -177,6 +177,32 @@ def test_checkpoints_resume_and_restore(run):
 
 
 @needs_data
+def test_a_change_of_ema_decay_between_calls_restores(run, tmp_path):
+    """A checkpoint without a moving average, resumed by a run that keeps one, starts it at its weights; one
+    with it, restored by a run without it, drops it; any other layout is still refused."""
+    from chatdyn.rl import checkpoint
+
+    d = run["distiller"]
+    path = run["ckpt"] / f"ckpt_{ITERS + 1:09d}.msgpack"
+    with_ema = pulse._init_state(d.nets, pulse._optimizer(pulse.TINY), jax.random.PRNGKey(0), d.env.obs_size, ema=True)
+    state, step, _, _ = pulse._restore_file(path, with_ema)
+    assert step == ITERS + 1 and state.ema is not None
+    for a, b in zip(jax.tree_util.tree_leaves(state.ema), jax.tree_util.tree_leaves(run["state2"].params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    averaged = dataclasses.replace(state, ema=jax.tree_util.tree_map(lambda x: x + 1.0, state.params))
+    checkpoint.save(tmp_path, ITERS + 1, averaged, config=pulse.TINY, keep=1)
+    back = d.restore(str(tmp_path))  # TINY keeps no average
+    assert back.ema is None
+    again, _, _, _ = pulse._restore_file(tmp_path / f"ckpt_{ITERS + 1:09d}.msgpack", with_ema)
+    a, b = jax.tree_util.tree_leaves(again.ema)[0], jax.tree_util.tree_leaves(state.params)[0]
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b) + 1.0)
+    other = pulse._init_state(dataclasses.replace(d.nets, latent_dim=3), pulse._optimizer(pulse.TINY),
+                              jax.random.PRNGKey(0), d.env.obs_size)
+    with pytest.raises(ChatDynError, match="shape"):
+        pulse._restore_file(path, other)
+
+
+@needs_data
 def test_export_round_trip(run):
     d, state = run["distiller"], run["state2"]
     out = d.export(run["tmp"] / "student.msgpack", state, command="test")
@@ -265,8 +291,11 @@ def test_cli_distils_a_path_follower_resumes_and_exports(tmp_path, capsys):
     checkpoint.save_params(teacher, {"policy": pol.params, "obs_stats": normalize.to_stored(pol.obs_stats)},
                            meta={"config": pol.meta["config"]})
     ck, out, log = tmp_path / "ck", tmp_path / "student.msgpack", tmp_path / "log.jsonl"
-    base = ["--teacher", str(teacher), "--config", "tiny", "--ckpt", str(ck), "--log", str(log)]
+    # a moving average of the weights (decay 0.5: it trails the weights visibly after 3 iterations) is exported
+    base = ["--teacher", str(teacher), "--config", "tiny", "--ckpt", str(ck), "--log", str(log), "--set",
+            "ema_decay=0.5"]
     assert distill_pedestrian.main([*base, "--iterations", "2", "--set", "teacher_iterations=1"]) == 0
+    before = pulse.restore_checkpoint_file(ck / f"ckpt_{2:09d}.msgpack")[0]
     assert distill_pedestrian.main([*base, "--iterations", "1", "--export", str(out)]) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.splitlines() if x.startswith("{")]
     rows = [x for x in lines if "done" not in x]
@@ -278,3 +307,22 @@ def test_cli_distils_a_path_follower_resumes_and_exports(tmp_path, capsys):
     s = pulse.load_student(out)
     assert s.teacher_task == "follow" and s.meta["iteration"] == 3 and "--export" in s.meta["command"]
     assert s.obs_size == pol.obs_stats.mean.shape[0] and s.env_config == pol.env_config
+    after = pulse.restore_checkpoint_file(ck / f"ckpt_{3:09d}.msgpack")[0]
+    leaves = lambda t: [np.asarray(x) for x in jax.tree_util.tree_leaves(t)]  # noqa: E731
+    for got, e0, p1 in zip(leaves(s.params), leaves(before.ema), leaves(after.params)):
+        np.testing.assert_allclose(got, 0.5 * e0 + 0.5 * p1, rtol=1e-5, atol=1e-6)
+    assert any(not np.allclose(a, b) for a, b in zip(leaves(s.params), leaves(after.params)))
+    # an empty --ckpt started from the export: its weights and iteration count, nothing trained
+    out2 = tmp_path / "again.msgpack"
+    again = ["--teacher", str(teacher), "--config", "tiny", "--ckpt", str(tmp_path / "ck2"), "--iterations", "0",
+             "--init-student", str(out), "--export", str(out2)]
+    assert distill_pedestrian.main(again) == 0
+    s2 = pulse.load_student(out2)
+    assert s2.meta["iteration"] == 3
+    for a, b in zip(leaves(s2.params), leaves(s.params)):
+        np.testing.assert_array_equal(a, b)
+    capsys.readouterr()
+    with pytest.raises(SystemExit):  # a student of another shape
+        distill_pedestrian.main([*again[:-2], "--set", "latent_dim=4", "--ckpt", str(tmp_path / "ck3")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "a student of shape" in err[-1] and "this run distils into" in err[-1]

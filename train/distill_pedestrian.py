@@ -12,7 +12,9 @@ the end (keeping the newest --keep), prints one JSON line of metrics per iterati
 --export writes the student (chatdyn.pedestrian.pulse.load_student reads it). See chatdyn/pedestrian/pulse.py.
 
 --set FIELD=VALUE changes a DistillConfig field for this call (e.g. --set kl_weight=0.005); a resumed run takes
-the new value.
+the new value. --set ema_decay=0.98 keeps a moving average of the weights and exports it instead of the last
+iterate. --init-student FILE starts an empty --ckpt from an exported student's weights (fresh Adam moments, the
+file's iteration count), to go on from an export whose checkpoint is gone.
 """
 
 from __future__ import annotations
@@ -35,6 +37,8 @@ def main(argv=None) -> int:
     ap.add_argument("--export", type=Path, default=None, help="write the student weights (msgpack) at the end")
     ap.add_argument("--log", type=Path, default=None, help="append one JSON line per iteration")
     ap.add_argument("--keep", type=int, default=2, help="checkpoints kept in --ckpt")
+    ap.add_argument("--init-student", type=Path, default=None,
+                    help="an empty --ckpt starts from this exported student's weights (ignored when resuming)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a DistillConfig field (repeatable; a resumed run takes the new value)")
     args = ap.parse_args(argv)
@@ -44,6 +48,8 @@ def main(argv=None) -> int:
         ap.error("--minutes and --iterations must be >= 0")
     if not args.teacher.exists():
         ap.error(f"--teacher {args.teacher}: no such file")
+    if args.init_student is not None and not args.init_student.exists():
+        ap.error(f"--init-student {args.init_student}: no such file")
 
     import jax
 
@@ -72,11 +78,14 @@ def main(argv=None) -> int:
     print(f"config {args.config}: {cfg.num_envs} envs x {cfg.rollout_len} steps, latent {cfg.latent_dim}, encoder "
           f"{cfg.encoder_hidden}, prior {cfg.prior_hidden}, decoder {cfg.decoder_hidden}; teacher {args.teacher} "
           f"(task {distiller.teacher_task}, policy {distiller.teacher.hidden}); "
-          + (f"resuming from iteration {resumed}" if resumed is not None else "from scratch"), file=sys.stderr,
-          flush=True)
+          + (f"resuming from iteration {resumed}" if resumed is not None else
+             f"from the student {args.init_student}" if args.init_student else "from scratch")
+          + (f"; exporting the weights' moving average (decay {cfg.ema_decay})" if cfg.ema_decay else ""),
+          file=sys.stderr, flush=True)
     try:
         state, history = distiller.train(jax.random.PRNGKey(cfg.seed), ckpt_dir=str(args.ckpt), minutes=args.minutes,
-                                         iterations=args.iterations, log=log, keep=args.keep)
+                                         iterations=args.iterations, log=log, keep=args.keep,
+                                         init_student=args.init_student)
     except ChatDynError as e:
         ap.error(str(e))
     finally:

@@ -17,7 +17,8 @@ except for the first `teacher_iterations` iterations, driven by the teacher (beh
 is labelled with the teacher's deterministic action on the same observation, so the student learns the teacher's
 answer in the states its own mistakes lead to. Envs whose episode ended restart from a pool of fresh resets, as in
 ppo.py; non-finite samples are masked out of the loss and counted. One jit-compiled iteration (rollout scan +
-`epochs` x `minibatches` Adam steps); `Distiller.train` checkpoints and resumes like ppo.Trainer.train.
+`epochs` x `minibatches` Adam steps); `Distiller.train` checkpoints and resumes like ppo.Trainer.train. With
+`ema_decay` > 0 the state also keeps an exponential moving average of the weights, and that is what is exported.
 
 The teacher's observation statistics are kept frozen and shipped with the student (`save_student`/`load_student`),
 so the student sees exactly the inputs the teacher saw.
@@ -68,6 +69,10 @@ class DistillConfig:
     # iterations from 0 in which the teacher drives the envs (the labels are always the teacher's)
     teacher_iterations: int = 20
     max_grad_norm: float = 1.0
+    # > 0: keep an exponential moving average of the weights (updated once an iteration) and export it: a DAgger
+    # student's closed-loop error swings 1.7x between exports 10 iterations apart (session 31) while its training
+    # loss stays flat, so one iterate is a lottery ticket; the average of the last ~1/(1 - decay) is not
+    ema_decay: float = 0.0
     checkpoint_every: int = 50
     seed: int = 0
 
@@ -101,6 +106,8 @@ def check_config(cfg: DistillConfig) -> None:
                            f"{cfg.checkpoint_every})")
     if cfg.activation not in ACTIVATIONS:
         raise ChatDynError(f"activation {cfg.activation!r}: expected one of {', '.join(sorted(ACTIVATIONS))}")
+    if not 0.0 <= cfg.ema_decay < 1.0:
+        raise ChatDynError(f"ema_decay must be in [0, 1) (got {cfg.ema_decay})")
 
 
 # -- networks and pure functions ------------------------------------------------------------------------------
@@ -279,6 +286,7 @@ class DistillState:
     opt: Any
     key: jax.Array
     iteration: jax.Array
+    ema: Any = None  # the weights' moving average when ema_decay > 0 (what is exported), else None (no leaves)
 
 
 def _compact(keypath: str) -> bool:
@@ -310,19 +318,38 @@ class Distiller:
                                "env_steps": int(state.iteration) * cfg.num_envs * cfg.rollout_len})
 
     def restore(self, ckpt_dir: str, step: int | None = None) -> DistillState:
-        state, _, _, _ = checkpoint.restore(ckpt_dir, self.init(jax.random.PRNGKey(0)), step)
-        return jax.tree_util.tree_map(jnp.asarray, state)
+        step = checkpoint.latest_step(ckpt_dir) if step is None else int(step)
+        if step is None:
+            raise checkpoint.CheckpointError(f"{ckpt_dir}: no checkpoint found")
+        state, _, _, _ = _restore_file(Path(ckpt_dir) / f"ckpt_{step:09d}.msgpack", self.init(jax.random.PRNGKey(0)))
+        return state
+
+    def from_student(self, path: str | Path) -> DistillState:
+        """A fresh state (new Adam moments, the file's iteration) whose weights are an exported student's: to go
+        on distilling from an export whose checkpoint was not kept. The student must have this run's shape."""
+        s = load_student(path)
+        if s.nets != self.nets or s.obs_size != int(self.env.obs_size):
+            raise ChatDynError(f"{path}: a student of shape {s.nets} over {s.obs_size} observations; this run "
+                               f"distils into {self.nets} over {int(self.env.obs_size)}")
+        params = jax.tree_util.tree_map(jnp.asarray, s.params)
+        state = self.init(jax.random.PRNGKey(self.config.seed))
+        return dataclasses.replace(state, params=params, opt=_optimizer(self.config).init(params),
+                                   iteration=jnp.asarray(int(s.meta.get("iteration", 0)), jnp.int32),
+                                   ema=params if state.ema is not None else None)
 
     def train(self, key: jax.Array | None = None, ckpt_dir: str | None = None, minutes: float | None = None,
-              iterations: int | None = None, log: Callable[[dict], None] | None = None, keep: int = 2):
+              iterations: int | None = None, log: Callable[[dict], None] | None = None, keep: int = 2,
+              init_student: str | Path | None = None):
         """Run iterations (for `minutes` of wall clock, compile included, or `iterations`), resuming from the
-        newest checkpoint in ckpt_dir and checkpointing every `checkpoint_every` and at the end.
-        Returns (state, per-iteration metrics)."""
+        newest checkpoint in ckpt_dir (else from `init_student`'s weights, if given, else from scratch) and
+        checkpointing every `checkpoint_every` and at the end. Returns (state, per-iteration metrics)."""
         cfg = self.config
         key = jax.random.PRNGKey(cfg.seed) if key is None else key
         state = self.init(key)
         if ckpt_dir and checkpoint.latest_step(ckpt_dir) is not None:
             state = self.restore(ckpt_dir)
+        elif init_student is not None:
+            state = self.from_student(init_student)
         env_state = self.init_envs(jax.random.fold_in(state.key, int(state.iteration)))
 
         def step(carry):
@@ -337,7 +364,9 @@ class Distiller:
         return state, history
 
     def export(self, path: str | Path, state: DistillState, command: str = "") -> Path:
-        return save_student(path, state.params, self.teacher.obs_stats, self.config, self.teacher.env_config,
+        """The student file of a state: its moving average of the weights when it keeps one, else its weights."""
+        params = state.params if state.ema is None else state.ema
+        return save_student(path, params, self.teacher.obs_stats, self.config, self.teacher.env_config,
                             teacher=self.teacher_path, teacher_task=self.teacher_task,
                             iteration=int(state.iteration), command=command)
 
@@ -346,10 +375,25 @@ def _optimizer(cfg: DistillConfig):
     return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.learning_rate))
 
 
-def _init_state(nets: Nets, tx, key: jax.Array, obs_size: int) -> DistillState:
+def _init_state(nets: Nets, tx, key: jax.Array, obs_size: int, ema: bool = False) -> DistillState:
     k_p, k_s = jax.random.split(key)
     params = init_params(nets, k_p, obs_size)
-    return DistillState(params, tx.init(params), k_s, jnp.zeros((), jnp.int32))
+    return DistillState(params, tx.init(params), k_s, jnp.zeros((), jnp.int32), params if ema else None)
+
+
+def _restore_file(path: Path, template: DistillState) -> tuple[DistillState, int, dict, dict]:
+    """checkpoint.restore_file, also across a change of ema_decay between calls: a checkpoint without a moving
+    average starts one at its weights, and one with it restored by a run without it drops it."""
+    try:
+        state, step, config, extra = checkpoint.restore_file(path, template)
+    except checkpoint.CheckpointError as first:
+        other = dataclasses.replace(template, ema=template.params if template.ema is None else None)
+        try:
+            state, step, config, extra = checkpoint.restore_file(path, other)
+        except checkpoint.CheckpointError:
+            raise first from None
+        state = dataclasses.replace(state, ema=state.params if template.ema is not None else None)
+    return jax.tree_util.tree_map(jnp.asarray, state), step, config, extra
 
 
 def _check_teacher(policy, env) -> None:
@@ -400,7 +444,7 @@ def make_distill(config: DistillConfig = FULL, teacher=None, env=None) -> Distil
     obs_size = int(env.obs_size)
 
     def init(key):
-        return _init_state(nets, tx, key, obs_size)
+        return _init_state(nets, tx, key, obs_size, ema=cfg.ema_decay > 0)
 
     @jax.jit
     def init_envs(key):
@@ -463,7 +507,9 @@ def make_distill(config: DistillConfig = FULL, teacher=None, env=None) -> Distil
                        deviation=jnp.sum(traj["deviation"]) / n_valid, fell=falls / n_valid,
                        fall_rate=falls / jnp.maximum(ended, 1.0), nonfinite=jnp.sum(1.0 - traj["valid"]),
                        teacher_driven=by_teacher.astype(jnp.float32))
-        state = DistillState(params, opt, key, state.iteration + 1)
+        ema = None if state.ema is None else jax.tree_util.tree_map(
+            lambda e, p: cfg.ema_decay * e + (1.0 - cfg.ema_decay) * p, state.ema, params)
+        state = DistillState(params, opt, key, state.iteration + 1, ema)
         return state, env_state, metrics
 
     return Distiller(cfg, env, teacher, task, teacher_path, nets, init, init_envs, step)
@@ -479,9 +525,9 @@ def restore_checkpoint_file(path: str | Path) -> tuple[DistillState, int, dict, 
         obs_size, action_size = int(extra["obs_size"]), int(extra["action_size"])
     except Exception:
         raise ChatDynError(f"{path}: not a PULSE distillation checkpoint") from None
-    template = _init_state(nets_of(cfg, action_size), _optimizer(cfg), jax.random.PRNGKey(0), obs_size)
-    state, step, config, extra = checkpoint.restore_file(path, template)
-    return jax.tree_util.tree_map(jnp.asarray, state), step, config, extra
+    template = _init_state(nets_of(cfg, action_size), _optimizer(cfg), jax.random.PRNGKey(0), obs_size,
+                           ema=cfg.ema_decay > 0)
+    return _restore_file(Path(path), template)
 
 
 # -- export --------------------------------------------------------------------------------------------------
