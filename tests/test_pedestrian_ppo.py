@@ -85,7 +85,7 @@ def test_tiny_train_masks_nonfinite_and_resumes_from_a_small_checkpoint(tmp_path
 
     lib = load_default_library(clips=("motions/isaaclab_amp/humanoid_walk.npz",))
     env = _PoisonedEnv(PedestrianEnv(lib, ppo.TINY.env))
-    trainer = ppo.make_train(ppo.TINY, env=env)
+    trainer = ppo.make_train(dataclasses.replace(ppo.TINY, policy_ema=0.5), env=env)  # also a weight average
     init = trainer.init(jax.random.PRNGKey(0))
     learner, hist = trainer.train(jax.random.PRNGKey(0), ckpt_dir=str(tmp_path), iterations=2)
     assert int(learner.iteration) == 2 and len(hist) == 2
@@ -112,8 +112,14 @@ def test_tiny_train_masks_nonfinite_and_resumes_from_a_small_checkpoint(tmp_path
     assert step == 2 and extra["env_steps"] == 2 * ppo.TINY.num_envs * ppo.TINY.rollout_len
     for a, b in zip(jax.tree_util.tree_leaves(learner.policy), jax.tree_util.tree_leaves(restored.policy)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    leaves = lambda t: [np.asarray(x) for x in jax.tree_util.tree_leaves(t)]  # noqa: E731
+    for a, b in zip(leaves(learner.policy_avg), leaves(restored.policy_avg)):
+        np.testing.assert_array_equal(a, b)
     pol = executor.load_policy(path)
     assert pol.hidden == ppo.TINY.policy_hidden and pol.env_config.traj_points == ppo.TINY.env.traj_points
+    for a, b in zip(leaves(pol.params), leaves(learner.policy_avg)):  # a checkpoint runs as its export would
+        np.testing.assert_array_equal(a, b)
+    assert any(not np.allclose(a, b) for a, b in zip(leaves(learner.policy_avg), leaves(learner.policy)))
     # a second call resumes: step count continues, training goes on from the stored parameters
     learner2, hist2 = trainer.train(jax.random.PRNGKey(0), ckpt_dir=str(tmp_path), iterations=1)
     assert int(learner2.iteration) == 3 and hist2[0]["iteration"] == 3
@@ -122,6 +128,14 @@ def test_tiny_train_masks_nonfinite_and_resumes_from_a_small_checkpoint(tmp_path
                                                     jax.tree_util.tree_leaves(learner2.policy))]
     assert any(moved)
     assert float(learner2.obs_stats.count) > float(learner.obs_stats.count)
+    # the average moved halfway from where it was toward the new policy
+    for got, a, p in zip(leaves(learner2.policy_avg), leaves(learner.policy_avg), leaves(learner2.policy)):
+        np.testing.assert_allclose(got, 0.5 * a + 0.5 * p, rtol=1e-5, atol=1e-7)
+    # a call without the average resumes the same file (and drops it); one with it resumes a file without it
+    plain = ppo.make_train(ppo.TINY, env=env)
+    assert plain.init(jax.random.PRNGKey(0)).policy_avg is None
+    got, _, _, _ = checkpoint.restore(tmp_path, plain.init(jax.random.PRNGKey(0)), optional=ppo.AVERAGE)
+    assert got.policy_avg is None and int(got.iteration) == 3
 
 
 def test_full_config_checkpoint_fits_15_mb(tmp_path):

@@ -1,5 +1,7 @@
 """rl/: MLP shapes, running statistics against numpy, checkpoint round trip and resume."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -112,3 +114,31 @@ def test_read_header_tells_checkpoints_from_weight_files(tmp_path):
     (tmp_path / "junk.msgpack").write_bytes(b"\xc1 not msgpack")
     with pytest.raises(checkpoint.CheckpointError, match="junk.msgpack: not a msgpack policy file"):
         checkpoint.read_header(tmp_path / "junk.msgpack", "policy file")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class _Averaged:
+    params: dict
+    avg: dict | None = None
+
+
+def test_restore_across_a_switched_optional_field(tmp_path):
+    """A state's optional field (a weight average a run keeps or not) survives being switched between calls."""
+    on = _Averaged({"w": jnp.arange(3.0)}, {"w": jnp.full(3, 7.0)})
+    off = _Averaged({"w": jnp.zeros(3)})
+    optional = ("avg", lambda s: s.params)
+    checkpoint.save(tmp_path / "off", 1, _Averaged({"w": jnp.arange(3.0) + 1}))
+    got, _, _, _ = checkpoint.restore(tmp_path / "off", on, optional=optional)  # switched on: starts at the weights
+    np.testing.assert_array_equal(np.asarray(got.avg["w"]), [1.0, 2.0, 3.0])
+    checkpoint.save(tmp_path / "on", 1, on)
+    got, _, _, _ = checkpoint.restore(tmp_path / "on", off, optional=optional)  # switched off: dropped
+    assert got.avg is None
+    np.testing.assert_array_equal(np.asarray(got.params["w"]), [0.0, 1.0, 2.0])
+    got, _, _, _ = checkpoint.restore(tmp_path / "on", _Averaged({"w": jnp.zeros(3)}, {"w": jnp.zeros(3)}),
+                                      optional=optional)
+    np.testing.assert_array_equal(np.asarray(got.avg["w"]), [7.0, 7.0, 7.0])  # kept as stored
+    with pytest.raises(checkpoint.CheckpointError, match="shape"):  # any other mismatch is still refused
+        checkpoint.restore(tmp_path / "on", _Averaged({"w": jnp.zeros(4)}), optional=optional)
+    with pytest.raises(checkpoint.CheckpointError, match="arrays"):  # and without `optional`, so is this one
+        checkpoint.restore(tmp_path / "off", on)

@@ -182,7 +182,7 @@ def main(argv=None) -> int:
     if args.export and jax.process_index() == 0:
         from chatdyn.pedestrian import latent
 
-        payload = {"policy": learner.policy, "obs_stats": normalize.to_stored(learner.obs_stats)}
+        payload = {"policy": learner.export_policy, "obs_stats": normalize.to_stored(learner.obs_stats)}
         extra_meta = {}
         if cfg.hierarchy == "high":  # self-contained: the executor needs the frozen low level too
             payload["low"] = latent.low_level_payload(trainer.env.low)

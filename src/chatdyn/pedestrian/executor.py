@@ -159,7 +159,8 @@ def load_policy(path: str | Path) -> Policy:
         hierarchy = cfg.get("hierarchy")
         low = (latent.load_low_level(cfg["low_level"]) if hierarchy == "high" else
                pulse.load_student(cfg["low_level"]) if hierarchy == "pulse" else None)
-        return Policy(learner.policy, learner.obs_stats, _env_config_from(cfg), {"config": cfg, "iteration": step},
+        return Policy(learner.export_policy, learner.obs_stats, _env_config_from(cfg),
+                      {"config": cfg, "iteration": step},
                       low, cfg.get("policy_activation", "relu"))
     raw, meta = checkpoint.load_params(path)
     if meta.get("format") == pulse.FORMAT:  # a path follower's distilled student: its encoder is the high level

@@ -121,6 +121,10 @@ class TrainConfig:
     # while the value net and the discriminator learn: for a run warm-started from an exported policy
     # (`warm_start_from`), which carries neither, so that a random critic does not steer it at first
     policy_warmup: int = 0
+    # > 0: keep an exponential moving average of the policy's weights (once an iteration; the rollouts still use
+    # the current policy) and export it. Exports of one run 676 iterations apart, with flat training figures, followed
+    # at 0.117 and 0.135 m (session 32); averaging the distiller's weights this way cut its exports' E_f by 17 %.
+    policy_ema: float = 0.0
     checkpoint_every: int = 50
     seed: int = 0
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -225,6 +229,16 @@ class Learner:
     obs_stats: normalize.RunningStats
     key: jax.Array
     iteration: jax.Array
+    policy_avg: Any = None  # the policy's moving average when policy_ema > 0 (what is exported), else None
+
+    @property
+    def export_policy(self):
+        """The weights an export ships: the moving average when the run keeps one, else the policy."""
+        return self.policy if self.policy_avg is None else self.policy_avg
+
+
+# restores a checkpoint across a change of policy_ema between calls (checkpoint.restore_file)
+AVERAGE = ("policy_avg", lambda learner: learner.policy)
 
 
 @dataclass(frozen=True)
@@ -260,7 +274,7 @@ class Trainer:
         key = jax.random.PRNGKey(cfg.seed) if key is None else key
         learner = self.init(key)
         if ckpt_dir and checkpoint.latest_step(ckpt_dir) is not None:
-            learner, _, _, _ = checkpoint.restore(ckpt_dir, learner)
+            learner, _, _, _ = checkpoint.restore(ckpt_dir, learner, optional=AVERAGE)
             learner = jax.tree_util.tree_map(jnp.asarray, learner)
         elif warm_start is not None:
             learner = warm_start(learner)
@@ -383,7 +397,7 @@ def init_learner(cfg: TrainConfig, key: jax.Array, obs_size: int, action_size: i
     vp = value_net.init(kv, obs0)
     dp = disc_net.init(kd, jnp.zeros((1, disc_in)))
     learner = Learner(pp, vp, dp, tx_p.init(pp), tx_v.init(vp), tx_d.init(dp), normalize.init(obs_size),
-                      kn, jnp.zeros((), jnp.int32))
+                      kn, jnp.zeros((), jnp.int32), pp if cfg.policy_ema > 0 else None)
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x).astype(jnp.asarray(x).dtype), learner)
 
 
@@ -423,7 +437,8 @@ def warm_start_from(policy, cfg: TrainConfig) -> Callable[[Learner], Learner]:
     tx_p = _nets(cfg, action_size)[3]
 
     def apply(learner: Learner) -> Learner:
-        return dataclasses.replace(learner, policy=new, opt_policy=tx_p.init(new), obs_stats=stats)
+        return dataclasses.replace(learner, policy=new, opt_policy=tx_p.init(new), obs_stats=stats,
+                                   policy_avg=None if learner.policy_avg is None else new)
     return apply
 
 
@@ -451,7 +466,7 @@ def restore_checkpoint_file(path) -> tuple[Learner, int, dict, dict]:
     cfg_dict, _ = checkpoint.read_config(path)
     cfg = config_from_dict(cfg_dict)
     template = init_learner(cfg, jax.random.PRNGKey(0), *sizes_of(cfg), cfg.amp_window * Fe.AMP_FEATURE_SIZE)
-    learner, step, config, extra = checkpoint.restore_file(path, template)
+    learner, step, config, extra = checkpoint.restore_file(path, template, optional=AVERAGE)
     return jax.tree_util.tree_map(jnp.asarray, learner), step, config, extra
 
 
@@ -474,6 +489,8 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
     skill = cfg.hierarchy == "skill"
     if cfg.mirror_weight > 0 and cfg.task != "follow":
         raise ChatDynError(f"mirror_weight: the mirror of task {cfg.task!r}'s observation is not defined")
+    if not 0.0 <= cfg.policy_ema < 1.0:
+        raise ChatDynError(f"policy_ema must be in [0, 1) (got {cfg.policy_ema})")
     if cfg.mirror_weight < 0 or (cfg.mirror_weight > 0 and cfg.hierarchy != "direct"):
         raise ChatDynError(f"mirror_weight {cfg.mirror_weight}: must be >= 0, and > 0 only with direct PD control "
                            f"(hierarchy {cfg.hierarchy!r}: a latent has no mirror)")
@@ -685,7 +702,9 @@ def make_train(config: TrainConfig = FULL, env: PedestrianEnv | None = None, dev
 
         (learner,), pm = jax.lax.scan(epoch, (learner,), jax.random.split(k_upd, cfg.update_epochs))
         stats = par.update_stats(learner.obs_stats, traj["obs"], mask=traj["valid"])  # all shards' samples
-        learner = dataclasses.replace(learner, obs_stats=stats, iteration=learner.iteration + 1)
+        avg = None if learner.policy_avg is None else jax.tree_util.tree_map(
+            lambda a, p: cfg.policy_ema * a + (1.0 - cfg.policy_ema) * p, learner.policy_avg, learner.policy)
+        learner = dataclasses.replace(learner, obs_stats=stats, iteration=learner.iteration + 1, policy_avg=avg)
         metrics = {k: jnp.mean(v) for k, v in pm.items()}
         means = par.pmean({"reward": jnp.mean(reward), "task_reward": jnp.mean(traj["r_task"]),
                            "style_reward": jnp.mean(r_style), "deviation": jnp.mean(traj["deviation"]),

@@ -71,15 +71,16 @@ class DistillConfig:
     max_grad_norm: float = 1.0
     # > 0: keep an exponential moving average of the weights (updated once an iteration) and export it: a DAgger
     # student's closed-loop error swings 1.7x between exports 10 iterations apart (session 31) while its training
-    # loss stays flat, so one iterate is a lottery ticket; the average of the last ~1/(1 - decay) is not
-    ema_decay: float = 0.0
+    # loss stays flat, so one iterate is a lottery ticket. At 0.98 (~50 iterations) the average of two checkpoints
+    # followed held-out paths at 0.111 and 0.118 m against their own weights' 0.133 and 0.143 (session 32)
+    ema_decay: float = 0.98
     checkpoint_every: int = 50
     seed: int = 0
 
 
 TINY = DistillConfig(num_envs=4, rollout_len=4, epochs=4, minibatches=2, learning_rate=1e-3, latent_dim=8,
                      encoder_hidden=(32,), prior_hidden=(32,), decoder_hidden=(32,), teacher_iterations=2,
-                     checkpoint_every=1)
+                     checkpoint_every=1, ema_decay=0.0)  # the CLI test runs the average
 FULL = DistillConfig()
 CONFIGS = {"tiny": TINY, "full": FULL}
 
@@ -245,7 +246,7 @@ def load_teacher(path: str | Path):
         _refuse_hierarchical(path, cfg)
         task = _teacher_task(cfg)
         learner, step, cfg, _ = ppo.restore_checkpoint_file(path)
-        return executor.Policy(learner.policy, learner.obs_stats, env_config_from_dict(cfg.get("env") or {}),
+        return executor.Policy(learner.export_policy, learner.obs_stats, env_config_from_dict(cfg.get("env") or {}),
                                {"config": cfg, "iteration": step}), task
     meta = header["meta"]
     cfg = meta.get("config") or {}
@@ -384,15 +385,7 @@ def _init_state(nets: Nets, tx, key: jax.Array, obs_size: int, ema: bool = False
 def _restore_file(path: Path, template: DistillState) -> tuple[DistillState, int, dict, dict]:
     """checkpoint.restore_file, also across a change of ema_decay between calls: a checkpoint without a moving
     average starts one at its weights, and one with it restored by a run without it drops it."""
-    try:
-        state, step, config, extra = checkpoint.restore_file(path, template)
-    except checkpoint.CheckpointError as first:
-        other = dataclasses.replace(template, ema=template.params if template.ema is None else None)
-        try:
-            state, step, config, extra = checkpoint.restore_file(path, other)
-        except checkpoint.CheckpointError:
-            raise first from None
-        state = dataclasses.replace(state, ema=state.params if template.ema is not None else None)
+    state, step, config, extra = checkpoint.restore_file(path, template, optional=("ema", lambda s: s.params))
     return jax.tree_util.tree_map(jnp.asarray, state), step, config, extra
 
 

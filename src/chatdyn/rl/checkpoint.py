@@ -120,13 +120,14 @@ def _check_shapes(template: Any, restored: Any, path: Path) -> None:
             raise CheckpointError(f"{path}: leaf {i} has shape {np.shape(b)}, expected {np.shape(a)}")
 
 
-def restore(directory: str | os.PathLike, template: Any, step: int | None = None) -> tuple[Any, int, dict, dict]:
-    """Load (state, step, config, extra); the newest checkpoint unless `step` is given."""
+def restore(directory: str | os.PathLike, template: Any, step: int | None = None,
+            optional: tuple[str, Callable[[Any], Any]] | None = None) -> tuple[Any, int, dict, dict]:
+    """Load (state, step, config, extra); the newest checkpoint unless `step` is given (`optional`: restore_file)."""
     directory = Path(directory)
     step = latest_step(directory) if step is None else int(step)
     if step is None:
         raise CheckpointError(f"{directory}: no checkpoint found")
-    return restore_file(directory / f"ckpt_{step:09d}.msgpack", template)
+    return restore_file(directory / f"ckpt_{step:09d}.msgpack", template, optional)
 
 
 def read_header(path: str | os.PathLike, what: str = "weight file") -> dict:
@@ -164,8 +165,35 @@ def read_config(path: str | os.PathLike) -> tuple[dict, int]:
         raise CheckpointError(f"{path}: cannot read checkpoint ({type(e).__name__}: {e})") from None
 
 
-def restore_file(path: str | os.PathLike, template: Any) -> tuple[Any, int, dict, dict]:
-    """Load (state, step, config, extra) from one checkpoint file."""
+def restore_file(path: str | os.PathLike, template: Any,
+                 optional: tuple[str, Callable[[Any], Any]] | None = None) -> tuple[Any, int, dict, dict]:
+    """Load (state, step, config, extra) from one checkpoint file.
+
+    optional = (field, fill): the template is a dataclass whose `field` may be off (None, no arrays), such as a
+    moving average of the weights that a run keeps or not; a file written with it on, restored into a template with
+    it off, drops it, and one written with it off, restored into a template with it on, gets fill(state)."""
+    if optional is None:
+        return _restore_file(path, template)
+    field, fill = optional
+    on = getattr(template, field) is not None
+    other = dataclasses.replace(template, **{field: None if on else fill(template)})
+    n_stored = _stored_count(path)
+    count = lambda t: len(jax.tree_util.tree_leaves(t))  # noqa: E731
+    if n_stored == count(template) or n_stored != count(other):  # the layout asked for (or no better guess)
+        return _restore_file(path, template)
+    state, step, config, extra = _restore_file(path, other)
+    return dataclasses.replace(state, **{field: fill(state) if on else None}), step, config, extra
+
+
+def _stored_count(path: str | os.PathLike) -> int | None:
+    """How many arrays a checkpoint file holds (None if it cannot tell: restore_file then says why)."""
+    try:
+        return int(flax.serialization.msgpack_restore(Path(path).read_bytes())["state"]["n"])
+    except Exception:
+        return None
+
+
+def _restore_file(path: str | os.PathLike, template: Any) -> tuple[Any, int, dict, dict]:
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"{path}: no such checkpoint")
