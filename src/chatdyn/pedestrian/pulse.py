@@ -290,6 +290,10 @@ class DistillState:
     ema: Any = None  # the weights' moving average when ema_decay > 0 (what is exported), else None (no leaves)
 
 
+# restores a checkpoint across a change of ema_decay between calls (checkpoint.restore_file)
+AVERAGE = ("ema", lambda state: state.params)
+
+
 def _compact(keypath: str) -> bool:
     """Adam moments are stored as bfloat16 in checkpoints (parameters stay float32)."""
     return keypath.startswith(".opt")
@@ -319,11 +323,8 @@ class Distiller:
                                "env_steps": int(state.iteration) * cfg.num_envs * cfg.rollout_len})
 
     def restore(self, ckpt_dir: str, step: int | None = None) -> DistillState:
-        step = checkpoint.latest_step(ckpt_dir) if step is None else int(step)
-        if step is None:
-            raise checkpoint.CheckpointError(f"{ckpt_dir}: no checkpoint found")
-        state, _, _, _ = _restore_file(Path(ckpt_dir) / f"ckpt_{step:09d}.msgpack", self.init(jax.random.PRNGKey(0)))
-        return state
+        state, _, _, _ = checkpoint.restore(ckpt_dir, self.init(jax.random.PRNGKey(0)), step, optional=AVERAGE)
+        return jax.tree_util.tree_map(jnp.asarray, state)
 
     def from_student(self, path: str | Path) -> DistillState:
         """A fresh state (new Adam moments, the file's iteration) whose weights are an exported student's: to go
@@ -385,7 +386,7 @@ def _init_state(nets: Nets, tx, key: jax.Array, obs_size: int, ema: bool = False
 def _restore_file(path: Path, template: DistillState) -> tuple[DistillState, int, dict, dict]:
     """checkpoint.restore_file, also across a change of ema_decay between calls: a checkpoint without a moving
     average starts one at its weights, and one with it restored by a run without it drops it."""
-    state, step, config, extra = checkpoint.restore_file(path, template, optional=("ema", lambda s: s.params))
+    state, step, config, extra = checkpoint.restore_file(path, template, optional=AVERAGE)
     return jax.tree_util.tree_map(jnp.asarray, state), step, config, extra
 
 
