@@ -12,9 +12,9 @@ the end (keeping the newest --keep), prints one JSON line of metrics per iterati
 --export writes the student (chatdyn.pedestrian.pulse.load_student reads it). See chatdyn/pedestrian/pulse.py.
 
 --set FIELD=VALUE changes a DistillConfig field for this call (e.g. --set kl_weight=0.005); a resumed run takes
-the new value. --set ema_decay=0.98 keeps a moving average of the weights and exports it instead of the last
-iterate. --init-student FILE starts an empty --ckpt from an exported student's weights (fresh Adam moments, the
-file's iteration count), to go on from an export whose checkpoint is gone.
+the new value. The export is a moving average of the weights (ema_decay, 0.98 by default; --set ema_decay=0
+exports the last iterate instead). --init-student FILE starts an empty --ckpt from an exported student's weights
+(fresh Adam moments, the file's iteration count), to go on from an export whose checkpoint is gone.
 """
 
 from __future__ import annotations

@@ -172,40 +172,30 @@ def restore_file(path: str | os.PathLike, template: Any,
     optional = (field, fill): the template is a dataclass whose `field` may be off (None, no arrays), such as a
     moving average of the weights that a run keeps or not; a file written with it on, restored into a template with
     it off, drops it, and one written with it off, restored into a template with it on, gets fill(state)."""
-    if optional is None:
-        return _restore_file(path, template)
-    field, fill = optional
-    on = getattr(template, field) is not None
-    other = dataclasses.replace(template, **{field: None if on else fill(template)})
-    n_stored = _stored_count(path)
-    count = lambda t: len(jax.tree_util.tree_leaves(t))  # noqa: E731
-    if n_stored == count(template) or n_stored != count(other):  # the layout asked for (or no better guess)
-        return _restore_file(path, template)
-    state, step, config, extra = _restore_file(path, other)
-    return dataclasses.replace(state, **{field: fill(state) if on else None}), step, config, extra
-
-
-def _stored_count(path: str | os.PathLike) -> int | None:
-    """How many arrays a checkpoint file holds (None if it cannot tell: restore_file then says why)."""
-    try:
-        return int(flax.serialization.msgpack_restore(Path(path).read_bytes())["state"]["n"])
-    except Exception:
-        return None
-
-
-def _restore_file(path: str | os.PathLike, template: Any) -> tuple[Any, int, dict, dict]:
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"{path}: no such checkpoint")
     try:
         payload = flax.serialization.msgpack_restore(path.read_bytes())
-        state = _unflat(template, payload["state"], path)
+        stored = payload["state"]
+        switched = None
+        if optional is not None:  # the file holds the other layout when its array count says so
+            field, fill = optional
+            on = getattr(template, field) is not None
+            other = dataclasses.replace(template, **{field: None if on else fill(template)})
+            count = lambda t: len(jax.tree_util.tree_leaves(t))  # noqa: E731
+            if int(stored["n"]) != count(template) and int(stored["n"]) == count(other):
+                template, switched = other, (field, fill, on)
+        state = _unflat(template, stored, path)
         config = json.loads(payload.get("config", "{}"))
         extra = json.loads(payload.get("extra", "{}"))
     except CheckpointError:
         raise
     except Exception as e:  # corrupt bytes or a different pytree layout
         raise CheckpointError(f"{path}: cannot read checkpoint ({type(e).__name__}: {e})") from None
+    if switched:
+        field, fill, on = switched
+        state = dataclasses.replace(state, **{field: fill(state) if on else None})
     return state, int(payload["step"]), config, extra
 
 
