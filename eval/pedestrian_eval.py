@@ -475,16 +475,18 @@ def realism_by_group(feats: np.ndarray, ref: np.ndarray) -> dict:
 
 
 def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx",
-             retries: int = 0) -> tuple[dict, np.ndarray]:
+             retries: int = 0, lead: int | None = None) -> tuple[dict, np.ndarray]:
     """Metrics of one policy on one path set (one simulation per path), and its kinetic feature windows;
     with retries > 0 also "retried": the figures of what the executor returns when each fallen path is
-    simulated again up to `retries` times (executor.retry_falls)."""
+    simulated again up to `retries` times (executor.retry_falls). Each path has the executor's run-up of `lead`
+    frames (default executor.LEAD_IN_FRAMES; 0: the humanoid is put down at the path's first point)."""
     import jax
 
     from chatdyn.pedestrian import executor
 
     key = jax.random.PRNGKey(seed)
-    rec = executor.rollout(policy, list(paths), key, backend=backend)
+    lead = executor.LEAD_IN_FRAMES if lead is None else lead
+    rec = executor.rollout(policy, list(paths), key, backend=backend, lead=lead)
     n = paths.shape[1]
     root = rec["xpos"][:, :n, 0, :2]
     ef = np.linalg.norm(root - paths, axis=-1)
@@ -492,7 +494,7 @@ def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx",
     fell = rec["fell"][:, :n].any(axis=1)
     retried = None
     if retries > 0:
-        rec2, kept = executor.retry_falls(policy, list(paths), key, rec, retries, backend=backend)
+        rec2, kept = executor.retry_falls(policy, list(paths), key, rec, retries, backend=backend, lead=lead)
         ef2, ep2, fell2 = ef.mean(axis=1), ep.mean(axis=1), fell.copy()
         for i in np.flatnonzero(kept):
             r2 = rec2["xpos"][i, :n, 0, :2]
@@ -556,7 +558,9 @@ def _ci_cells(ci: dict) -> str:
 def markdown(result: dict) -> str:
     lines = ["# Pedestrian evaluation", "", f"Command: `{result['command']}`  ", f"Device: {result['device']} ({result.get('physics', 'mjx')} physics); "
              f"{result['paths']} held-out paths of {result['seconds']:g} s (seed {result['seed']}), "
-             f"{result['low_paths']} low-speed (<= {LOW_SPEED:g} m/s) paths; eval wall {result['wall_s']:.0f} s.", "",
+             f"{result['low_paths']} low-speed (<= {LOW_SPEED:g} m/s) paths; eval wall {result['wall_s']:.0f} s.  ",
+             f"Each path follows a run-up of {result.get('lead_in_frames', 0)} frames (executor.lead_in), simulated "
+             "and cut: frame 0 is the pedestrian at the path's first point.", "",
              "| Method | E_f (m) ↓ | E_path (m) ↓ | fall rate ↓ | FID ↓ | Div ↑ | l-FID ↓ | l-Div ↑ |",
              "|---|---|---|---|---|---|---|---|"]
     ref = result["reference"]
@@ -703,6 +707,9 @@ def main(argv=None) -> int:
     ap.add_argument("--retries", type=int, default=None,
                     help="ours also as the executor returns it, a fallen path simulated again up to this many times "
                          "(default: the executor's RETRIES; 0: one simulation per path only)")
+    ap.add_argument("--lead-in", type=int, default=None,
+                    help="frames of run-up simulated before each path and cut (default: the executor's "
+                         "LEAD_IN_FRAMES; 0: start at the path's first point, as before session 33)")
     ap.add_argument("--out", type=Path, default=Path("eval/results/pedestrian"), help="writes OUT.json and OUT.md")
     args = ap.parse_args(argv)
     import jax
@@ -711,6 +718,7 @@ def main(argv=None) -> int:
     from chatdyn.pedestrian.motion.library import load_default_library
 
     t0 = time.time()
+    lead = executor.LEAD_IN_FRAMES if args.lead_in is None else args.lead_in
     low_n = args.low_paths if args.low_paths is not None else args.paths
     paths = heldout_paths(args.paths, args.seconds, args.seed)
     low = heldout_paths(low_n, args.seconds, args.seed + 1, max_speed=LOW_SPEED)
@@ -721,7 +729,8 @@ def main(argv=None) -> int:
     norm_low, norm_all = _standardised(ref_low, ref)
     result = {"command": "python " + " ".join([sys.argv[0]] + list(argv if argv is not None else sys.argv[1:])),
               "device": str(jax.devices()[0]), "physics": args.backend, "paths": args.paths, "low_paths": low_n,
-              "plan_paths": args.plan_paths, "seconds": args.seconds, "seed": args.seed, "reference": {"windows": int(len(ref)), "low_windows": int(len(ref_low)),
+              "plan_paths": args.plan_paths, "seconds": args.seconds, "seed": args.seed, "lead_in_frames": lead,
+              "reference": {"windows": int(len(ref)), "low_windows": int(len(ref_low)),
                                                "Div": diversity(norm_all), "l-Div": diversity(norm_low),
                                                "foot": reference_foot_contact(library),
                                                "gait": gait_summary(np.concatenate(
@@ -738,8 +747,8 @@ def main(argv=None) -> int:
             continue
         policy = executor.load_policy(w)
         tries = (executor.RETRIES if args.retries is None else args.retries) if name == "ours (PPO + AMP)" else 0
-        r, feats = evaluate(policy, paths, args.seed, args.backend, tries)
-        r_low, feats_low = evaluate(policy, low, args.seed + 1, args.backend)
+        r, feats = evaluate(policy, paths, args.seed, args.backend, tries, lead)
+        r_low, feats_low = evaluate(policy, low, args.seed + 1, args.backend, lead=lead)
         r.update(realism(feats, ref))
         lo = realism(feats_low, ref_low) if len(ref_low) > 1 else {"FID": float("nan"), "Div": float("nan")}
         control = ("direct PD targets" if policy.low is None else
@@ -747,7 +756,7 @@ def main(argv=None) -> int:
                    if policy.low_key[0] == "pulse" else
                    "hierarchical: latent %d-D over a pretrained low level" % policy.low.latent_dim)
         if planned is not None:
-            r["planner"] = evaluate(policy, planned, args.seed + 2, args.backend, tries)[0]
+            r["planner"] = evaluate(policy, planned, args.seed + 2, args.backend, tries, lead)[0]
         r.update({"l-FID": lo["FID"], "l-Div": lo["Div"], "low": r_low, "weights": str(w), "control": control,
                   "meta": {k: policy.meta.get(k) for k in ("command", "iteration", "device") if k in policy.meta}})
         result["methods"][name] = r

@@ -97,7 +97,8 @@ def test_track_pedestrians_batched_rollout(tiny_policy, backend):
     policy, _ = tiny_policy
     plan = _plan()
     before = plan.to_dict()
-    out = executor.track_pedestrians([plan], params=policy, key=jax.random.PRNGKey(1), backend=backend)
+    lead = {"mjx": 0, "native": executor.LEAD_IN_FRAMES}[backend]
+    out = executor.track_pedestrians([plan], params=policy, key=jax.random.PRNGKey(1), backend=backend, lead=lead)
     assert plan.to_dict() == before  # inputs untouched
     car = out[0].actor("vehicle_0")
     assert car.frames is None and car.to_dict() == plan.actor("vehicle_0").to_dict()
@@ -118,9 +119,11 @@ def test_track_pedestrians_batched_rollout(tiny_policy, backend):
         np.testing.assert_array_equal(body_pos[:, 0, 0], f["x"])
         np.testing.assert_array_equal(body_pos[:, 0, 1], f["y"])
         np.testing.assert_allclose(np.linalg.norm(body_rot, axis=-1), 1.0, atol=1e-3)
-        # the start is on the planned path; an untrained policy does not follow it, so no more than that
-        np.testing.assert_allclose([f["x"][0], f["y"][0]], [a.trajectory.x[0], a.trajectory.y[0]], atol=1e-3)
-        assert body_pos[0, :, 2].min() > -0.01  # standing on, not in, the floor
+        if backend == "native":  # frame 0 comes after the run-up (an untrained policy does not follow it)
+            assert np.isfinite(a.extra["executor"]["mean_follow_err"])
+        else:  # without one, the start is on the planned path; an untrained policy does not follow it after that
+            np.testing.assert_allclose([f["x"][0], f["y"][0]], [a.trajectory.x[0], a.trajectory.y[0]], atol=1e-3)
+            assert body_pos[0, :, 2].min() > -0.01  # standing on, not in, the floor
         assert a.extra["executor"]["kind"] == "pedestrian"
         assert a.extra["executor"]["physics"] == {"mjx": "mjx", "native": "mujoco"}[backend]
     d = out[0].to_dict()
@@ -130,7 +133,7 @@ def test_track_pedestrians_batched_rollout(tiny_policy, backend):
 def test_retry_falls_picks_by_per_path_try_keys(monkeypatch):
     from chatdyn.pedestrian import executor
 
-    def fake_rollout(policy, paths, key, devices=None, backend="auto", n_frames=None, min_batch=4):
+    def fake_rollout(policy, paths, key, devices=None, backend="auto", n_frames=None, min_batch=4, lead=0):
         keys = np.asarray(key)
         keys = np.asarray(jax.random.split(keys, len(paths))) if keys.shape == (2,) else keys
         fell = np.zeros((len(paths), n_frames or 64), bool)
@@ -188,6 +191,51 @@ def test_retry_falls_keeps_the_first_upright_try(tiny_policy):
         executor.rollout(policy, paths, np.zeros((3, 2), np.uint32), backend="native")
 
 
+def test_lead_in_runs_up_into_the_path_at_its_start_speed():
+    from chatdyn.pedestrian import executor as ex
+
+    t = np.arange(90, dtype=np.float64)[:, None] / 30.0
+    heading = np.array([[0.6, 0.8]])
+    for speed in (3.0, 1.2):
+        path = np.array([2.0, -1.0]) + speed * t * heading
+        run = ex.lead_in(path, 64)
+        assert run.shape == (64, 2)
+        steps = np.diff(np.concatenate([run, path[:1]]), axis=0)
+        np.testing.assert_allclose(steps / np.linalg.norm(steps, axis=1, keepdims=True), np.repeat(heading, 64, 0),
+                                   atol=1e-9)  # a straight line into the start, along the path's direction
+        v = np.linalg.norm(steps, axis=1) * 30.0
+        assert np.all(np.diff(v) >= -1e-9)  # speeding up, never slowing
+        np.testing.assert_allclose(v[0], min(speed, ex.LEAD_IN_FROM))
+        settle = int(ex.LEAD_IN_SETTLE_S * 30)
+        np.testing.assert_allclose(v[-settle:], speed)  # at the path's own speed for the last 0.7 s
+        if speed > ex.LEAD_IN_FROM:  # the ramp between is at LEAD_IN_ACCEL
+            ramp = np.diff(v)[(v[:-1] > ex.LEAD_IN_FROM + 1e-6) & (v[1:] < speed - 1e-6)]
+            assert len(ramp) and np.allclose(ramp * 30.0, ex.LEAD_IN_ACCEL)
+    standing = np.repeat([[1.0, 2.0]], 40, 0)
+    np.testing.assert_array_equal(ex.lead_in(standing, 64), np.repeat(standing[:1], 64, 0))
+
+
+@pytest.mark.skipif(not HAVE_DATA, reason="shared motion data not present")
+def test_rollout_cuts_its_run_up_and_keeps_its_falls(tiny_policy):
+    from chatdyn.pedestrian import executor
+
+    policy, _ = tiny_policy
+    t = np.arange(50)[:, None] / 30.0
+    paths = [np.hstack([v * t, 0 * t]) for v in (0.0, 1.0, 2.5, 3.0)]
+    key = jax.random.PRNGKey(5)
+    rec = executor.rollout(policy, paths, key, backend="native", lead=64)
+    whole = executor.rollout(policy, [np.concatenate([executor.lead_in(p, 64), p]) for p in paths], key,
+                             backend="native", n_frames=128, lead=0)  # the same simulation, run-up kept
+    assert rec["fell"].shape == (4, 64)
+    for k in ("qpos", "qvel", "xpos", "xquat"):
+        np.testing.assert_array_equal(rec[k], whole[k][:, 64:])
+    np.testing.assert_array_equal(rec["fell"][:, 1:], whole["fell"][:, 65:])
+    np.testing.assert_array_equal(rec["fell"][:, 0], whole["fell"][:, :65].any(axis=1))
+    assert rec["fell"][:, 0].any()  # an untrained policy falls in its run-up: that fall is kept, at frame 0
+    with pytest.raises(ChatDynError, match="lead-in must be >= 0"):
+        executor.rollout(policy, paths, key, backend="native", lead=-1)
+
+
 @pytest.mark.skipif(not HAVE_DATA, reason="shared motion data not present")
 def test_bench_retries_tiny(tiny_policy, tmp_path):
     import bench_retries
@@ -209,9 +257,12 @@ def test_pedestrian_eval_tiny(tiny_policy, tmp_path):
 
     _, weights = tiny_policy
     out = tmp_path / "ped"
+    # no run-up: an untrained policy falls in one, leaving no upright frame to measure (and 64 frames keep the
+    # compiled shape of the other MJX tests)
     assert pedestrian_eval.main(["--weights", str(weights), "--paths", "2", "--plan-paths", "3", "--seconds", "2",
-                                 "--out", str(out)]) == 0
+                                 "--lead-in", "0", "--out", str(out)]) == 0
     res = json.loads(out.with_suffix(".json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
+    assert res["lead_in_frames"] == 0
     ours = res["methods"]["ours (PPO + AMP)"]
     assert res["methods"]["PPO without AMP"] is None
     for k in ("E_f", "E_path", "fall_rate", "FID", "Div", "l-FID", "l-Div"):

@@ -171,15 +171,16 @@ def test_skill_then_high_level_train_export_and_execute(tmp_path, capsys):
     policy = executor.load_policy(high_file)
     assert policy.low is not None and policy.low_key == ("ase", policy.low.hidden, 4, NJ)
     path = np.stack([np.linspace(0, 1.5, 40), np.zeros(40)], 1)
-    rec = executor.rollout(policy, [path], jax.random.PRNGKey(0), backend="native")
+    # no run-up (lead=0): both simulators start from the same state
+    rec = executor.rollout(policy, [path], jax.random.PRNGKey(0), backend="native", lead=0)
     assert rec["xpos"].shape[2:] == (15, 3) and np.isfinite(rec["xpos"]).all()
-    mjx_rec = executor.rollout(policy, [path], jax.random.PRNGKey(0), backend="mjx")  # the batched MJX path
+    mjx_rec = executor.rollout(policy, [path], jax.random.PRNGKey(0), backend="mjx", lead=0)  # batched MJX
     assert np.isfinite(mjx_rec["xpos"]).all()
     # same start and control law; the two simulators agree closely over the first steps (see native.py)
     np.testing.assert_allclose(mjx_rec["xpos"][0, :3, 0], rec["xpos"][0, :3, 0], atol=2e-3)
     # the high level drives the body: a different latent policy (perturbed weights) moves it differently
     other = dataclasses.replace(policy, params=jax.tree_util.tree_map(lambda p: p * 0.0, policy.params))
-    rec2 = executor.rollout(other, [path], jax.random.PRNGKey(0), backend="native")
+    rec2 = executor.rollout(other, [path], jax.random.PRNGKey(0), backend="native", lead=0)
     assert float(np.abs(rec2["qpos"][0, 20:] - rec["qpos"][0, 20:]).max()) > 1e-4
     with pytest.raises(SystemExit):
         tp.main(["--config", "tiny", "--hierarchy", "high", "--ckpt", str(tmp_path / "x"), "--iterations", "1"])

@@ -286,7 +286,7 @@ def closed_loop(policy):
     raw = pedestrian_eval.heldout_paths(8, 10.0, seed=11)
     key = jax.random.PRNGKey(3)
     kw = {"backend": "mjx"} if "backend" in inspect.signature(executor.rollout).parameters else {}
-    mjx_rec = executor.rollout(policy, list(raw), key, **kw)
+    mjx_rec = executor.rollout(policy, list(raw), key, lead=0, **kw)  # no run-up: both start from the same state
     n_frames = mjx_rec["xpos"].shape[1]
     env = _env(policy, n_frames)
     padded = np.stack([executor.extend_path(np.asarray(p, np.float32), env.path_len) for p in raw])  # as rollout pads

@@ -32,7 +32,7 @@ from chatdyn import parallel as par
 from chatdyn.errors import ChatDynError, PlanError
 from chatdyn.pedestrian import features as Fe
 from chatdyn.pedestrian import humanoid as H
-from chatdyn.pedestrian.env import EnvConfig, PedestrianEnv, env_config_from_dict
+from chatdyn.pedestrian.env import REST_FRAMES, REST_SPEED, EnvConfig, PedestrianEnv, env_config_from_dict, start_speed
 from chatdyn.rl import checkpoint, normalize
 from chatdyn.rl.networks import make_mlp
 from chatdyn.schema import ScenePlan
@@ -82,6 +82,15 @@ RETRIES = 2
 # rollout this small costs its steps' latency, not its width); a larger first batch gets a retry batch of its own
 # power of two, one more compile rather than twice the work.
 RETRY_SHARED_BATCH = 1024
+# A run-up simulated before every path's first point and cut from the result (lead_in): the humanoid starts from a
+# walking frame (<= 1.84 m/s; faster start frames fall, above) this many frames before the path begins, on a straight
+# line into its start, and reaches the path's start speed LEAD_IN_SETTLE_S before it, so frame 0 is a pedestrian
+# already moving as its path asks rather than a clip pose put down there. 64 frames keep a 10 s path at 384 simulated
+# frames (two compiled shapes of FRAME_MULTIPLE). A fall in the run-up is the pedestrian's fall (frame 0's flag).
+LEAD_IN_FRAMES = 64
+LEAD_IN_FROM = 1.8  # m/s: the run-up's first speed at most (the start frames' top speed)
+LEAD_IN_ACCEL = 1.5  # m/s^2, from LEAD_IN_FROM up to a faster path's start speed (3 m/s in 0.8 s)
+LEAD_IN_SETTLE_S = 0.7  # s at the path's start speed before its first point
 # control steps over which a path's end velocity is measured (0.2 s) for its continuation (extend_path)
 END_VELOCITY_FRAMES = 6
 
@@ -307,18 +316,37 @@ def extend_path(path: np.ndarray, length: int) -> np.ndarray:
     return np.concatenate([path, tail])
 
 
+def lead_in(path: np.ndarray, frames: int) -> np.ndarray:
+    """The (frames, 2) run-up before `path` (L, 2) at 30 Hz (see LEAD_IN_FRAMES): held at its first point where the
+    path starts at rest (env.REST_SPEED over env.REST_FRAMES), else a straight line into that point along the path's
+    start direction, at min(start speed, LEAD_IN_FROM) at first, accelerating at LEAD_IN_ACCEL to the start speed
+    reached LEAD_IN_SETTLE_S before the path begins."""
+    path = np.asarray(path)
+    speed = float(start_speed(path, FPS, np))
+    if speed < REST_SPEED:
+        return np.repeat(path[:1], frames, axis=0)
+    k = min(REST_FRAMES, len(path) - 1)
+    direction = (path[k] - path[0]) / np.linalg.norm(path[k] - path[0])
+    before = (np.arange(1, frames + 1) - 0.5) / FPS  # mid-times of the run-up's steps, seconds before the start
+    steps = np.clip(speed - LEAD_IN_ACCEL * (before - LEAD_IN_SETTLE_S), min(speed, LEAD_IN_FROM), speed) / FPS
+    return (path[0] - np.cumsum(steps)[::-1, None] * direction).astype(path.dtype)
+
+
 def _batch_for(n_paths: int, n_devices: int, min_batch: int = MIN_BATCH) -> int:
     return par.padded_size(max(min_batch, 1 << (n_paths - 1).bit_length()), n_devices)
 
 
 def rollout(policy: Policy, paths: list[np.ndarray], key: jax.Array, devices: int | None = None,
-            backend: str = "auto", n_frames: int | None = None, min_batch: int = MIN_BATCH) -> dict:
+            backend: str = "auto", n_frames: int | None = None, min_batch: int = MIN_BATCH,
+            lead: int = LEAD_IN_FRAMES) -> dict:
     """Roll the policy out along xy paths sampled at 30 Hz (each (L_i, 2)).
 
     `key` is one PRNG key, split into one per path, or (N, 2) keys, one per path. Returns arrays of shape
     (N, n_frames, ...) with n_frames the padded length (or the given one, at least it): qpos, qvel, xpos
     (15 bodies), xquat (wxyz) and fell; frame 0 is the start state. backend: see `backend_for`; the MJX
-    batch is padded to a power of two >= min_batch (a larger min_batch reuses a compiled batch shape)."""
+    batch is padded to a power of two >= min_batch (a larger min_batch reuses a compiled batch shape). Each path is
+    simulated after a run-up of `lead` frames (lead_in; 0: none), cut from the result; frame 0 then is the state at
+    the path's first point, and its `fell` says whether the pedestrian fell in the run-up."""
     paths = [np.asarray(p, np.float32) for p in paths]
     for i, p in enumerate(paths):
         if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 2 or not np.isfinite(p).all():
@@ -327,6 +355,14 @@ def rollout(policy: Policy, paths: list[np.ndarray], key: jax.Array, devices: in
     if n_frames is not None and (n_frames < need or n_frames % FRAME_MULTIPLE):
         raise ChatDynError(f"pedestrian rollout: n_frames {n_frames} must be a multiple of {FRAME_MULTIPLE} >= {need}")
     n_frames = n_frames or need
+    if lead < 0:
+        raise ChatDynError(f"pedestrian rollout: lead-in must be >= 0 frames, got {lead}")
+    if lead:
+        rec = rollout(policy, [np.concatenate([lead_in(p, lead), p]) for p in paths], key, devices, backend,
+                      int(np.ceil((n_frames + lead) / FRAME_MULTIPLE) * FRAME_MULTIPLE), min_batch, lead=0)
+        out = {k: np.array(v[:, lead:lead + n_frames]) for k, v in rec.items()}
+        out["fell"][:, 0] = rec["fell"][:, :lead + 1].any(axis=1)
+        return out
     keys = np.asarray(key)
     if keys.shape not in ((2,), (len(paths), 2)):
         raise ChatDynError(f"pedestrian rollout: key must be one PRNG key or {len(paths)} of them, got {keys.shape}")
@@ -352,9 +388,10 @@ def rollout(policy: Policy, paths: list[np.ndarray], key: jax.Array, devices: in
 
 
 def retry_falls(policy: Policy, paths: list[np.ndarray], key: jax.Array, rec: dict, retries: int = RETRIES,
-                devices: int | None = None, backend: str = "auto") -> tuple[dict, np.ndarray]:
+                devices: int | None = None, backend: str = "auto", lead: int = LEAD_IN_FRAMES) -> tuple[dict, np.ndarray]:
     """`rec` (rollout(policy, paths, key, ...)) with each fallen pedestrian's rows replaced by its first
-    upright retry (see RETRIES); a path falls if it does within its own length. All tries of all fallen
+    upright retry (see RETRIES), each with the rollout's run-up of `lead` frames; a path falls if it does within its
+    own length. All tries of all fallen
     pedestrians run as one batch, on MJX in the first rollout's compiled shape while that is <=
     RETRY_SHARED_BATCH. Try t of path i draws with split(fold_in(key, t), N)[i], so the result does not depend
     on which other paths fell. Returns the new arrays and the kept try per path (0 = the first rollout; a path
@@ -376,7 +413,7 @@ def retry_falls(policy: Policy, paths: list[np.ndarray], key: jax.Array, rec: di
                            for t in range(1, retries + 1)])
     first_batch = _batch_for(len(paths), len(tuple(par.devices(devices))))
     again = rollout(policy, [paths[i] for i in who], keys, devices, backend, n_frames=rec["fell"].shape[1],
-                    min_batch=first_batch if first_batch <= RETRY_SHARED_BATCH else MIN_BATCH)
+                    min_batch=first_batch if first_batch <= RETRY_SHARED_BATCH else MIN_BATCH, lead=lead)
     upright = np.array([not np.asarray(again["fell"][j, :lengths[i]]).any() for j, i in enumerate(who)], bool)
     out = {k: np.array(v) for k, v in rec.items()}
     for j in range(len(who) - 1, -1, -1):  # backwards, so the earliest upright try is written last
@@ -396,14 +433,16 @@ def resample_30hz(t: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarr
 
 def track_pedestrians(plans: list[ScenePlan], params=None, key: jax.Array | None = None,
                       weights: str | Path | None = None, devices: int | None = None,
-                      backend: str = "auto", timings: dict | None = None, retries: int = RETRIES) -> list[ScenePlan]:
+                      backend: str = "auto", timings: dict | None = None, retries: int = RETRIES,
+                      lead: int = LEAD_IN_FRAMES) -> list[ScenePlan]:
     """Execute every pedestrian of every plan in one batched rollout; returns new plans (inputs
     untouched). The batch is split over `devices` (a count; None = all visible). backend: 'auto'
     (C MuJoCo on CPU, MJX on accelerators), 'mjx' or 'native'. Frames and body arrays are numpy
     float64 arrays rounded to 0.1 mm (Python lists of ~80 k floats per pedestrian cost more than the
     GPU rollout for a thousand scenes); `timings` (a dict) gets "rollout" and "unpack" seconds. A pedestrian
     that fell is simulated again up to `retries` times (retry_falls); extra["executor"] gets "try" (the kept
-    simulation, 0 = the first) and "fell" (whether the kept one fell)."""
+    simulation, 0 = the first) and "fell" (whether the kept one fell). Each pedestrian's frame 0 comes after a
+    run-up of `lead` frames into its first planned point (lead_in; 0: put down there from a walking clip pose)."""
     out = [copy.deepcopy(p) for p in plans]
     jobs = [(pi, a) for pi, p in enumerate(out) for a in p.actors if a.kind == "pedestrian"]
     if not jobs:
@@ -425,8 +464,8 @@ def track_pedestrians(plans: list[ScenePlan], params=None, key: jax.Array | None
     devs = tuple(par.devices(devices))
     used = backend_for(backend, devs)
     t0 = time.perf_counter()
-    rec = rollout(policy, paths, key, devices, used)
-    rec, kept = retry_falls(policy, paths, key, rec, retries, devices, used)
+    rec = rollout(policy, paths, key, devices, used, lead=lead)
+    rec, kept = retry_falls(policy, paths, key, rec, retries, devices, used, lead)
     t1 = time.perf_counter()
     r4 = lambda x: np.round(np.asarray(x, np.float64), 4)  # noqa: E731
     headings = np.asarray(Fe.heading(jnp.asarray(rec["xquat"][:, :, 0])))  # pelvis yaw, all at once
@@ -447,6 +486,6 @@ def track_pedestrians(plans: list[ScenePlan], params=None, key: jax.Array | None
     return out
 
 
-__all__ = ["BACKENDS", "backend_for", "extend_path", "Policy", "WEIGHTS", "load_policy", "as_policy", "hidden_sizes",
+__all__ = ["BACKENDS", "backend_for", "extend_path", "lead_in", "LEAD_IN_FRAMES", "Policy", "WEIGHTS", "load_policy", "as_policy", "hidden_sizes",
            "rollout", "rollout_env_config", "resample_30hz", "retry_falls", "RETRIES", "RETRY_SHARED_BATCH",
            "track_pedestrians"]
