@@ -21,9 +21,11 @@ Any weight file written by `train/train_pedestrian.py --export`, or a training c
   energy per unit mass and the mean acceleration magnitude (45 numbers per window). Both sets are
   normalised with the reference windows' statistics; FID is the Frechet distance of Gaussian fits
   of the generated and reference windows; Div the mean distance between random pairs of generated
-  windows. l-FID / l-Div: the same on the low-speed paths against reference windows whose mean root
-  speed is below 1 m/s. The reference clips are the training library (walks, runs; clips shorter
-  than one window are left out).
+  windows. Generated windows end before a path's first fall (a body lying still has near-zero kinetic
+  features, which the distance does not tell from walking; falls are counted apart); with no upright
+  window (every path fell at its start) FID and Div are undefined. l-FID / l-Div: the same on the
+  low-speed paths against reference windows whose mean root speed is below 1 m/s. The reference clips
+  are the training library (walks, runs; clips shorter than one window are left out).
 * FID by feature group: the same distance on each third of the features alone (which of them the
   gap comes from). Gait: cadence (steps/s) and step length in 3 s windows by their mean speed, against
   the clips' (gait_samples): a shuffling gait shows as many short steps.
@@ -133,6 +135,15 @@ def kinetic_features(body_pos: np.ndarray, fps: float = FPS) -> np.ndarray:
 
 def windows(body_pos: np.ndarray, window: int = WINDOW, stride: int = STRIDE) -> list[np.ndarray]:
     return [body_pos[s:s + window] for s in range(0, body_pos.shape[0] - window + 1, stride)]
+
+
+def upright_features(body_pos: np.ndarray, upright: np.ndarray) -> np.ndarray:
+    """Kinetic features (N, 45) of the windows of body_pos (paths, T, 15, 3) that end before each path's first
+    fall (`upright` (paths, T): frames before it). A body lying on the floor has near-zero kinetic features, which
+    the Frechet distance does not tell from walking: a baseline that fell in every run-up scored an FID near
+    ours (session 33). Falls are counted apart."""
+    feats = [kinetic_features(w) for bp, up in zip(body_pos, upright) for w in windows(bp[:int(up.sum())])]
+    return np.asarray(feats).reshape(-1, 3 * body_pos.shape[2])
 
 
 def reference_features(library) -> tuple[np.ndarray, np.ndarray]:
@@ -504,9 +515,9 @@ def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx",
                    "E_f": float(ef2.mean()), "E_path": float(ep2.mean()), "fall_rate": float(fell2.mean()),
                    "E_f_no_fall": float(ef2[~fell2].mean()) if (~fell2).any() else float("nan"),
                    "ci95": intervals(ef2, fell2, seed)}
-    feats = np.asarray([kinetic_features(w) for bp in rec["xpos"][:, :n] for w in windows(bp)])
     finite = bool(np.isfinite(rec["xpos"]).all())
     upright = ~np.logical_or.accumulate(rec["fell"][:, :n], axis=1)  # frames before a path's first fall
+    feats = upright_features(rec["xpos"][:, :n], upright)
     foot = foot_contact_summary([foot_contact_samples(rec["xpos"][:, :n], rec["xquat"][:, :n], upright)])
     gait = gait_summary(gait_samples(rec["xpos"][:, :n], upright))
     posture = posture_summary(posture_samples(rec["qpos"][:, :n], upright))
@@ -519,6 +530,8 @@ def evaluate(policy, paths: np.ndarray, seed: int, backend: str = "mjx",
 
 
 def realism(feats: np.ndarray, ref: np.ndarray) -> dict:
+    if len(feats) < 2 or len(ref) < 2:  # no upright motion to compare (every path fell at once), or no reference
+        return {"FID": float("nan"), "Div": float("nan"), "windows": int(len(feats)), "FID_by_group": {}}
     g, r = _standardised(feats, ref)
     return {"FID": frechet_distance(g, r), "Div": diversity(g), "windows": int(len(feats)),
             "FID_by_group": realism_by_group(feats, ref)}
@@ -750,7 +763,7 @@ def main(argv=None) -> int:
         r, feats = evaluate(policy, paths, args.seed, args.backend, tries, lead)
         r_low, feats_low = evaluate(policy, low, args.seed + 1, args.backend, lead=lead)
         r.update(realism(feats, ref))
-        lo = realism(feats_low, ref_low) if len(ref_low) > 1 else {"FID": float("nan"), "Div": float("nan")}
+        lo = realism(feats_low, ref_low)
         control = ("direct PD targets" if policy.low is None else
                    "hierarchical: residual %d-D on a PULSE prior + decoder" % policy.low.latent_dim
                    if policy.low_key[0] == "pulse" else
@@ -767,7 +780,8 @@ def main(argv=None) -> int:
     if result["methods"]["AMP, direct PD"] is None and ours["control"] == "direct PD targets":
         # the policy given as ours is itself of the baseline's form: say so rather than compare it to nothing
         result["missing"] = {"AMP, direct PD": "the row above: that policy has direct PD actions (the hierarchical "
-                                               "form, ours in the paper's sense, is not trained yet)"}
+                                               "form, ours in the paper's sense, is not shipped: pass it as --weights and this one as "
+                                               "--direct-pd-weights)"}
     result["wall_s"] = time.time() - t0
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(_finite_or_null(result), indent=1, default=str))

@@ -124,7 +124,7 @@ def test_track_pedestrians_batched_rollout(tiny_policy, backend):
         else:  # without one, the start is on the planned path; an untrained policy does not follow it after that
             np.testing.assert_allclose([f["x"][0], f["y"][0]], [a.trajectory.x[0], a.trajectory.y[0]], atol=1e-3)
             assert body_pos[0, :, 2].min() > -0.01  # standing on, not in, the floor
-        assert a.extra["executor"]["kind"] == "pedestrian"
+        assert a.extra["executor"]["kind"] == "pedestrian" and a.extra["executor"]["lead_in_frames"] == lead
         assert a.extra["executor"]["physics"] == {"mjx": "mjx", "native": "mujoco"}[backend]
     d = out[0].to_dict()
     assert "body_pos" in d["actors"][0] and "frames" in d["actors"][0] and "trajectory" in d["actors"][0]
@@ -265,10 +265,12 @@ def test_pedestrian_eval_tiny(tiny_policy, tmp_path):
     assert res["lead_in_frames"] == 0
     ours = res["methods"]["ours (PPO + AMP)"]
     assert res["methods"]["PPO without AMP"] is None
-    for k in ("E_f", "E_path", "fall_rate", "FID", "Div", "l-FID", "l-Div"):
+    for k in ("E_f", "E_path", "fall_rate"):
         assert np.isfinite(ours[k]), k
+    for k in ("FID", "Div"):  # over upright windows only: undefined (null) when every path fell within one
+        assert (ours[k] is None) == (ours["windows"] < 2), (k, ours["windows"])
     assert ours["E_f"] >= ours["E_path"] - 1e-9 and 0 <= ours["fall_rate"] <= 1
-    assert ours["paths"] == 2 and ours["frames"] == 61 and ours["windows"] > 0
+    assert ours["paths"] == 2 and ours["frames"] == 61
     assert res["reference"]["windows"] > 100 and res["reference"]["low_windows"] > 10
     assert 0 < res["reference"]["foot"]["contact_share"] < 1 and 0 <= ours["foot"]["contact_share"] <= 1
     md = out.with_suffix(".md").read_text()
@@ -321,6 +323,23 @@ def test_track_split_on_a_trailing_walker():
     ok = np.zeros((1, T), bool)
     ok[0, :30] = True
     assert sum(b["frames"] for b in pe.track_split(root[None], path[None], ok, ef, ep)) == 30
+
+
+def test_realism_windows_end_before_a_fall():
+    import pedestrian_eval as pe
+
+    t = np.arange(90)[:, None, None] / 30.0
+    walking = np.broadcast_to(np.concatenate([1.2 * t, 0 * t, 0.9 + 0 * t], -1), (90, 15, 3)).copy()
+    lying = np.zeros((90, 15, 3))
+    upright = np.ones((3, 90), bool)
+    upright[1, 40:] = False  # falls at frame 40
+    upright[2, :] = False  # fell in its run-up: frame 0 already
+    feats = pe.upright_features(np.stack([walking, walking, lying]), upright)
+    want = len(pe.windows(walking)) + len(pe.windows(walking[:40]))
+    assert feats.shape == (want, 45) and want > len(pe.windows(walking))
+    np.testing.assert_allclose(feats[:, :15], 0.5 * 1.2 ** 2, rtol=1e-6)  # every window is of the walk
+    assert pe.upright_features(lying[None], upright[2:]).shape == (0, 45)
+    assert np.isnan(pe.realism(np.zeros((0, 45)), feats)["FID"])  # no upright window: undefined
 
 
 def test_eval_metrics_on_known_inputs():

@@ -8,7 +8,9 @@ Planned paths are resampled to the 30 Hz control rate and padded to a few fixed 
 a multiple of 64, pedestrians to a power of two >= 4, then to a multiple of the device count) so
 compiled rollouts are reused across calls; the batch is split over the visible devices. Past its
 last point a path goes on at its end velocity (extend_path): the policy looks 2 s ahead, and a
-path held at its end would show every pedestrian still walking at the end of a plan a stop.
+path held at its end would show every pedestrian still walking at the end of a plan a stop. Before its
+first point a path gets a simulated run-up (lead_in, cut from the result), so frame 0 is a pedestrian
+already moving at the path's start speed, not a clip pose put down there.
 Each pedestrian gains `frames` = {"t", "x", "y", "heading", "speed"} of its pelvis at 30 Hz and, in
 `extra`, "bodies" (15 names), "body_pos" (frames x 15 x 3, metres, z up), "body_rot" (frames x 15 x 4,
 wxyz, world), "joints" and "joint_angles" (frames x 28, radians). Vehicles are left untouched.
@@ -85,8 +87,8 @@ RETRY_SHARED_BATCH = 1024
 # A run-up simulated before every path's first point and cut from the result (lead_in): the humanoid starts from a
 # walking frame (<= 1.84 m/s; faster start frames fall, above) this many frames before the path begins, on a straight
 # line into its start, and reaches the path's start speed LEAD_IN_SETTLE_S before it, so frame 0 is a pedestrian
-# already moving as its path asks rather than a clip pose put down there. 64 frames keep a 10 s path at 384 simulated
-# frames (two compiled shapes of FRAME_MULTIPLE). A fall in the run-up is the pedestrian's fall (frame 0's flag).
+# already moving as its path asks rather than a clip pose put down there. 64 frames are one FRAME_MULTIPLE: a 10 s
+# path simulates 384 frames instead of 320. A fall in the run-up is the pedestrian's fall (frame 0's flag).
 LEAD_IN_FRAMES = 64
 LEAD_IN_FROM = 1.8  # m/s: the run-up's first speed at most (the start frames' top speed)
 LEAD_IN_ACCEL = 1.5  # m/s^2, from LEAD_IN_FROM up to a faster path's start speed (3 m/s in 0.8 s)
@@ -388,14 +390,14 @@ def rollout(policy: Policy, paths: list[np.ndarray], key: jax.Array, devices: in
 
 
 def retry_falls(policy: Policy, paths: list[np.ndarray], key: jax.Array, rec: dict, retries: int = RETRIES,
-                devices: int | None = None, backend: str = "auto", lead: int = LEAD_IN_FRAMES) -> tuple[dict, np.ndarray]:
+                devices: int | None = None, backend: str = "auto",
+                lead: int = LEAD_IN_FRAMES) -> tuple[dict, np.ndarray]:
     """`rec` (rollout(policy, paths, key, ...)) with each fallen pedestrian's rows replaced by its first
-    upright retry (see RETRIES), each with the rollout's run-up of `lead` frames; a path falls if it does within its
-    own length. All tries of all fallen
-    pedestrians run as one batch, on MJX in the first rollout's compiled shape while that is <=
-    RETRY_SHARED_BATCH. Try t of path i draws with split(fold_in(key, t), N)[i], so the result does not depend
-    on which other paths fell. Returns the new arrays and the kept try per path (0 = the first rollout; a path
-    whose every try fell keeps try 0)."""
+    upright retry (see RETRIES), each with the rollout's run-up of `lead` frames; a path falls if it does within
+    its own length. All tries of all fallen pedestrians run as one batch, on MJX in the first rollout's compiled
+    shape while that is <= RETRY_SHARED_BATCH. Try t of path i draws with split(fold_in(key, t), N)[i], so the
+    result does not depend on which other paths fell. Returns the new arrays and the kept try per path (0 = the
+    first rollout; a path whose every try fell keeps try 0)."""
     if retries < 0:
         raise ChatDynError(f"pedestrian retries must be >= 0, got {retries}")
     lengths = [len(p) for p in paths]
@@ -441,8 +443,9 @@ def track_pedestrians(plans: list[ScenePlan], params=None, key: jax.Array | None
     float64 arrays rounded to 0.1 mm (Python lists of ~80 k floats per pedestrian cost more than the
     GPU rollout for a thousand scenes); `timings` (a dict) gets "rollout" and "unpack" seconds. A pedestrian
     that fell is simulated again up to `retries` times (retry_falls); extra["executor"] gets "try" (the kept
-    simulation, 0 = the first) and "fell" (whether the kept one fell). Each pedestrian's frame 0 comes after a
-    run-up of `lead` frames into its first planned point (lead_in; 0: put down there from a walking clip pose)."""
+    simulation, 0 = the first), "fell" (whether the kept one fell) and "lead_in_frames". Each pedestrian's frame
+    0 comes after a run-up of `lead` frames into its first planned point (lead_in; 0: put down there from a
+    walking clip pose)."""
     out = [copy.deepcopy(p) for p in plans]
     jobs = [(pi, a) for pi, p in enumerate(out) for a in p.actors if a.kind == "pedestrian"]
     if not jobs:
@@ -479,13 +482,14 @@ def track_pedestrians(plans: list[ScenePlan], params=None, key: jax.Array | None
         a.extra = {**a.extra, "bodies": list(H.BODY_NAMES), "body_pos": r4(xpos), "body_rot": r4(xquat),
                    "joints": list(H.JOINT_NAMES), "joint_angles": r4(qpos[:, 7:]),
                    "executor": {"kind": "pedestrian", "fps": FPS, "physics": "mujoco" if used == "native" else "mjx",
-                                "fell": bool(rec["fell"][j, :m].any()), "try": int(kept[j]),
+                                "fell": bool(rec["fell"][j, :m].any()), "try": int(kept[j]), "lead_in_frames": lead,
                                 "mean_follow_err": round(err, 4)}}
     if timings is not None:
         timings.update(rollout=t1 - t0, unpack=time.perf_counter() - t1)
     return out
 
 
-__all__ = ["BACKENDS", "backend_for", "extend_path", "lead_in", "LEAD_IN_FRAMES", "Policy", "WEIGHTS", "load_policy", "as_policy", "hidden_sizes",
+__all__ = ["BACKENDS", "backend_for", "extend_path", "lead_in", "LEAD_IN_FRAMES", "Policy", "WEIGHTS", "load_policy",
+           "as_policy", "hidden_sizes",
            "rollout", "rollout_env_config", "resample_30hz", "retry_falls", "RETRIES", "RETRY_SHARED_BATCH",
            "track_pedestrians"]
