@@ -112,13 +112,13 @@ def test_cli_trains_a_pulse_high_level_from_the_student_and_the_executor_runs_it
     # a checkpoint of the run loads as the same hierarchical policy
     ck_pol = executor.load_policy(sorted(ck.glob("*.msgpack"))[-1])
     assert ck_pol.low_key == s.key and ck_pol.activation == "silu"
-    # the executor walks it on C MuJoCo and on MJX alike
+    # the executor walks it on C MuJoCo and on MJX alike (no run-up, lead=0: both from the same start state)
     path = np.stack([np.linspace(0, 1.5, 40), np.zeros(40)], 1)
-    rec = executor.rollout(pol, [path], jax.random.PRNGKey(0), backend="native")
-    mjx_rec = executor.rollout(pol, [path], jax.random.PRNGKey(0), backend="mjx")
+    rec = executor.rollout(pol, [path], jax.random.PRNGKey(0), backend="native", lead=0)
+    mjx_rec = executor.rollout(pol, [path], jax.random.PRNGKey(0), backend="mjx", lead=0)
     assert np.isfinite(rec["xpos"]).all() and np.isfinite(mjx_rec["xpos"]).all()
     np.testing.assert_allclose(mjx_rec["xpos"][0, :3, 0], rec["xpos"][0, :3, 0], atol=2e-3)
     # the high level drives the body: a zero residual (the prior's mean motion) moves it differently
     still = dataclasses.replace(pol, params=jax.tree_util.tree_map(lambda x: x * 0.0, pol.params))
-    rec2 = executor.rollout(still, [path], jax.random.PRNGKey(0), backend="native")
+    rec2 = executor.rollout(still, [path], jax.random.PRNGKey(0), backend="native", lead=0)
     assert float(np.abs(rec2["qpos"][0, 20:] - rec["qpos"][0, 20:]).max()) > 1e-4
