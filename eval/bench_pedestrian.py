@@ -85,6 +85,7 @@ VARIANTS = {
     "cg3_ls2": ({"solver": "cg", "solver_iterations": 3, "ls_iterations": 2}, []),
     "no_eulerdamp": ({"eulerdamp": False}, []),
     "dt90": ({"timestep": 1.0 / 90.0}, []),
+    "elliptic": ({"friction_cone": "elliptic"}, []),  # isotropic friction; every contact condim 3 (see EnvConfig)
     "no_pair": ({}, [_no_pairs]),
     "no_limits": ({}, [_no_limits]),
 }

@@ -62,6 +62,43 @@ def test_physics_overrides_apply_to_a_copy():
         physics_model(EnvConfig(solver="pgs"))
 
 
+def _foot_contact_forces(m: mujoco.MjModel, yaw: float) -> tuple[float, float]:
+    """Summed tangential and normal floor force (N) on the default pose, feet 2 mm deep, sliding at 1 m/s along
+    its heading `yaw`: one mj_forward, so the solver's answer itself, with no chaotic divergence."""
+    d = mujoco.MjData(m)
+    d.qpos[3:7] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+    mujoco.mj_kinematics(m, d)
+    box = m.geom_type == mujoco.mjtGeom.mjGEOM_BOX
+    low = min(d.geom_xpos[g, 2] - m.geom_size[g, 2 if box[g] else 0] for g in range(1, m.ngeom))
+    d.qpos[2] -= low + 0.002
+    d.qvel[:2] = [np.cos(yaw), np.sin(yaw)]
+    d.ctrl[:] = d.qpos[7:]
+    mujoco.mj_forward(m, d)
+    f, tangential, normal = np.zeros(6), 0.0, 0.0
+    for i in range(d.ncon):
+        mujoco.mj_contactForce(m, d, i, f)
+        world = d.contact[i].frame.reshape(3, 3).T @ f[:3]
+        tangential, normal = tangential + np.linalg.norm(world[:2]), normal + world[2]
+    assert d.ncon >= 4  # both feet on the floor
+    return tangential, normal
+
+
+def test_elliptic_friction_cone_grips_alike_in_every_direction():
+    pyramidal, elliptic = physics_model(EnvConfig()), physics_model(EnvConfig(friction_cone="elliptic"))
+    assert pyramidal.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL == H.model().opt.cone  # the model's, untouched
+    assert elliptic.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
+    assert (elliptic.geom_condim != 1).all() and (elliptic.pair_dim != 1).all() and (H.model().geom_condim == 1).any()
+    yaws = np.deg2rad([0.0, 30.0, 45.0, 90.0])
+    ell = np.array([_foot_contact_forces(elliptic, a) for a in yaws])
+    pyr = np.array([_foot_contact_forces(pyramidal, a) for a in yaws])
+    np.testing.assert_allclose(ell, ell[:1].repeat(len(yaws), 0), rtol=1e-6)  # isotropic
+    assert np.abs(pyr[2] / pyr[0] - 1).max() > 0.01  # the probe sees the pyramid's direction dependence
+    np.testing.assert_allclose(pyr[3], pyr[0], rtol=1e-6)  # a quarter turn maps the pyramid onto itself
+    mjx.put_model(elliptic)  # MJX takes it (it has no condim-1 contacts under an elliptic cone)
+    with pytest.raises(ValueError, match="EnvConfig.friction_cone: 'round'"):
+        physics_model(EnvConfig(friction_cone="round"))
+
+
 def test_body_velocities_match_finite_differences():
     m = H.model()
     d = mujoco.MjData(m)

@@ -55,6 +55,11 @@ class EnvConfig:
     ls_iterations: int = 0
     timestep: float = 0.0  # must divide the control period
     eulerdamp: bool = True  # False: Euler without implicit joint damping (True: as the model has it)
+    # "elliptic": isotropic friction. The model's pyramidal cone grips 29 % less along the world's diagonals than
+    # along its axes (the pyramid's square section), and a pedestrian put down standing within ~5 deg of a
+    # diagonal fell on half its start frames with the policy 2441 (session 34). MJX has no condim-1 contacts under
+    # an elliptic cone, so the frictionless limb contacts become condim 3 too. "": the model's (pyramidal)
+    friction_cone: str = ""
     # qvel clipping after every physics step (0 disables). The reference clips peak at 4.0 m/s root
     # speed, 1.3 m/s upwards, 4.7 rad/s root and 13 rad/s hinge rates; falling 1 m ends at 4.4 m/s.
     max_root_lin_vel: float = 10.0
@@ -250,7 +255,8 @@ def advance_reference_clock(t_ref: jax.Array, path: jax.Array, root_xy: jax.Arra
     return jnp.where(jnp.linalg.norm(point - root_xy, axis=-1) > max_lead, t_ref, nxt)
 
 
-PHYSICS_FIELDS = ("solver", "solver_iterations", "ls_iterations", "timestep", "eulerdamp")  # what physics_model reads
+# what physics_model reads
+PHYSICS_FIELDS = ("solver", "solver_iterations", "ls_iterations", "timestep", "eulerdamp", "friction_cone")
 
 
 def physics_model(cfg: EnvConfig, base: mujoco.MjModel | None = None) -> mujoco.MjModel:
@@ -269,6 +275,13 @@ def physics_model(cfg: EnvConfig, base: mujoco.MjModel | None = None) -> mujoco.
         m.opt.timestep = cfg.timestep
     if not cfg.eulerdamp:
         m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+    if cfg.friction_cone:
+        if cfg.friction_cone not in ("pyramidal", "elliptic"):
+            raise ValueError(f"EnvConfig.friction_cone: {cfg.friction_cone!r} is not one of pyramidal, elliptic")
+        if cfg.friction_cone == "elliptic":
+            m.opt.cone = int(mujoco.mjtCone.mjCONE_ELLIPTIC)
+            m.geom_condim[m.geom_condim == 1] = 3
+            m.pair_dim[m.pair_dim == 1] = 3
     return m
 
 
