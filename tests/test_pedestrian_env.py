@@ -95,6 +95,9 @@ def test_elliptic_friction_cone_grips_alike_in_every_direction():
     assert np.abs(pyr[2] / pyr[0] - 1).max() > 0.01  # the probe sees the pyramid's direction dependence
     np.testing.assert_allclose(pyr[3], pyr[0], rtol=1e-6)  # a quarter turn maps the pyramid onto itself
     mjx.put_model(elliptic)  # MJX takes it (it has no condim-1 contacts under an elliptic cone)
+    explicit = physics_model(EnvConfig(friction_cone="pyramidal"))
+    assert explicit.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
+    assert (explicit.geom_condim == H.model().geom_condim).all()
     with pytest.raises(ValueError, match="EnvConfig.friction_cone: 'round'"):
         physics_model(EnvConfig(friction_cone="round"))
 

@@ -276,10 +276,11 @@ def physics_model(cfg: EnvConfig, base: mujoco.MjModel | None = None) -> mujoco.
     if not cfg.eulerdamp:
         m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
     if cfg.friction_cone:
-        if cfg.friction_cone not in ("pyramidal", "elliptic"):
-            raise ValueError(f"EnvConfig.friction_cone: {cfg.friction_cone!r} is not one of pyramidal, elliptic")
-        if cfg.friction_cone == "elliptic":
-            m.opt.cone = int(mujoco.mjtCone.mjCONE_ELLIPTIC)
+        cones = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
+        if cfg.friction_cone not in cones:
+            raise ValueError(f"EnvConfig.friction_cone: {cfg.friction_cone!r} is not one of {', '.join(cones)}")
+        m.opt.cone = int(cones[cfg.friction_cone])
+        if cfg.friction_cone == "elliptic":  # MJX has no condim-1 contacts under an elliptic cone
             m.geom_condim[m.geom_condim == 1] = 3
             m.pair_dim[m.pair_dim == 1] = 3
     return m

@@ -490,6 +490,5 @@ def track_pedestrians(plans: list[ScenePlan], params=None, key: jax.Array | None
 
 
 __all__ = ["BACKENDS", "backend_for", "extend_path", "lead_in", "LEAD_IN_FRAMES", "Policy", "WEIGHTS", "load_policy",
-           "as_policy", "hidden_sizes",
-           "rollout", "rollout_env_config", "resample_30hz", "retry_falls", "RETRIES", "RETRY_SHARED_BATCH",
-           "track_pedestrians"]
+           "as_policy", "hidden_sizes", "rollout", "rollout_env_config", "resample_30hz", "retry_falls", "RETRIES",
+           "RETRY_SHARED_BATCH", "track_pedestrians"]
