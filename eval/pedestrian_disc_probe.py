@@ -119,7 +119,7 @@ def signal(kind: str, disc, params, expert: np.ndarray, policy: jnp.ndarray, arm
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--weights", type=Path, default=Path("src/chatdyn/pedestrian/weights/policy.msgpack"))
+    ap.add_argument("--weights", type=Path, default=Path("src/chatdyn/pedestrian/weights/direct_pd.msgpack"))
     ap.add_argument("--paths", type=int, default=64)
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--batch", type=int, default=512)

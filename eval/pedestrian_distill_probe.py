@@ -46,7 +46,7 @@ BATCH = 512
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--weights", default="src/chatdyn/pedestrian/weights/policy.msgpack")
+    ap.add_argument("--weights", default="src/chatdyn/pedestrian/weights/direct_pd.msgpack")
     ap.add_argument("--latent", type=int, default=32)
     ap.add_argument("--rounds", type=int, default=3, help="DAgger rounds after behaviour cloning")
     ap.add_argument("--paths", type=int, default=128, help="training paths per round (10 s each)")

@@ -780,8 +780,8 @@ def main(argv=None) -> int:
     if result["methods"]["AMP, direct PD"] is None and ours["control"] == "direct PD targets":
         # the policy given as ours is itself of the baseline's form: say so rather than compare it to nothing
         result["missing"] = {"AMP, direct PD": "the row above: that policy has direct PD actions (the hierarchical "
-                                               "form, ours in the paper's sense, is not shipped: pass it as "
-                                               "--weights and this one as --direct-pd-weights)"}
+                                               "form, ours in the paper's sense, is weights/policy.msgpack: "
+                                               "pass it as --weights and this one as --direct-pd-weights)"}
     result["wall_s"] = time.time() - t0
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(_finite_or_null(result), indent=1, default=str))

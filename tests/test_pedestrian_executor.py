@@ -77,6 +77,23 @@ def test_no_shipped_policy_is_a_clear_error(monkeypatch, tmp_path):
         executor.track_pedestrians([_plan()], params={"mlp": {}})
 
 
+def test_shipped_policies_hierarchical_default_and_direct_pd_teacher():
+    """weights/policy.msgpack is the PULSE student (the executor's default), direct_pd.msgpack its teacher; both read
+    the same observation layout, and the json beside each names its command and eval figures."""
+    from chatdyn.pedestrian import executor
+
+    default, teacher = executor.WEIGHTS, executor.WEIGHTS.parent / "direct_pd.msgpack"
+    if not (default.exists() and teacher.exists()):
+        pytest.skip("shipped weights not present")
+    hier, direct = executor.load_policy(default), executor.load_policy(teacher)
+    assert hier.low_key is not None and hier.low_key[0] == "pulse" and direct.low_key is None
+    assert hier.obs_stats.mean.shape == direct.obs_stats.mean.shape
+    assert hier.meta["teacher"].endswith("weights/direct_pd.msgpack")
+    for f in (default, teacher):
+        card = json.loads(f.with_suffix(".json").read_text())
+        assert card["eval"]["command"].startswith("python eval/pedestrian_eval.py") and card["eval"]["E_f_m"] < 0.1
+
+
 def test_resample_30hz():
     from chatdyn.pedestrian.executor import resample_30hz
 

@@ -31,7 +31,7 @@ FOLLOW_TOL = 0.03  # m, |mean following error native - MJX| over the paths up in
 
 @pytest.fixture(scope="session")
 def policy():
-    """The shipped interim policy if present, else a fresh init of the default env's layout."""
+    """The shipped (hierarchical) policy if present, else a fresh direct-PD init of the default env's layout."""
     from chatdyn.pedestrian import executor
     from chatdyn.pedestrian import humanoid as H
     from chatdyn.pedestrian.env import EnvConfig
@@ -236,9 +236,9 @@ def test_start_state_and_observation_match_env_reset(policy, mjx_open_loop):
         mujoco.mj_forward(m, d)
     cfg = env.cfg
     act = native._act_fn(policy.hidden, env.action_size, cfg.traj_points, cfg.traj_stride,
-                         cfg.task_slots + cfg.task_kinds)
+                         cfg.task_slots + cfg.task_kinds, policy.low_key, activation=policy.activation)
     stack = lambda f: np.stack([f(d) for d in ds]).astype(np.float32)  # noqa: E731
-    _, obs, clock = act(policy.params, policy.obs_stats, stack(lambda d: d.xpos), stack(lambda d: d.xquat),
+    _, obs, clock = act(policy.tree(), policy.obs_stats, stack(lambda d: d.xpos), stack(lambda d: d.xquat),
                         stack(lambda d: d.cvel), stack(lambda d: d.subtree_com[1]), paths,
                         np.zeros(len(paths), np.int32), np.bool_(True))
     assert np.asarray(clock).tolist() == [0] * len(paths)  # frame 0 is observed at the path's start

@@ -8,9 +8,9 @@ Each call restores the newest checkpoint in --ckpt (if any), trains for --minute
 training loop, compile included) or --iterations, and checkpoints (every `checkpoint_every`
 iterations and at the end, keeping the newest --keep); a training run spans several calls.
 With --config full a checkpoint is about 10 MB (Adam moments in bfloat16), so it can come back from
-a GPU call as one file (train/checkpoints/ is git-ignored: carry it to resume). To ship a policy, copy the
-export to src/chatdyn/pedestrian/weights/policy.msgpack and record its command and eval/pedestrian_eval.py
-figures in policy.json beside it (marked interim while it misses the targets).
+a GPU call as one file (train/checkpoints/ is git-ignored: carry it to resume). The shipped direct-PD policy is
+src/chatdyn/pedestrian/weights/direct_pd.msgpack (its command and eval/pedestrian_eval.py figures in direct_pd.json);
+the executor's default, weights/policy.msgpack, is its hierarchical student (train/distill_pedestrian.py).
 
 --set FIELD=VALUE / --env FIELD=VALUE change a training / env config field for this call (a resumed
 run takes the new value; the checkpoint's config records it).

@@ -17,7 +17,7 @@ MIN=${1:-8}
 source eval/results/device_setup.sh
 mkdir -p $OUT/dckpt
 if [ "${RESUME:-0}" = 1 ]; then cp ${CKPT_SRC:?}/ckpt_*.msgpack $OUT/dckpt/ || exit 1; fi
-TEACHER=${TEACHER:-src/chatdyn/pedestrian/weights/policy.msgpack}
+TEACHER=${TEACHER:-src/chatdyn/pedestrian/weights/direct_pd.msgpack}
 timeout $(python3 -c "print(int($MIN * 60 + 90))") python3 train/distill_pedestrian.py --teacher $TEACHER --config full \
   --ckpt $OUT/dckpt --keep 1 --minutes $MIN ${DISTILL_ARGS:-} --log $OUT/pedestrian_distill_log.jsonl \
   --export $OUT/student.msgpack > $OUT/distill_stdout.log 2>&1
