@@ -1,7 +1,7 @@
 """Pedestrian executor: every pedestrian of many plans walked by the policy in ONE batched MJX rollout.
 
     plans = track_pedestrians(plans)                     # the shipped policy (weights/policy.msgpack: hierarchical)
-    plans = track_pedestrians(plans, weights=executor.WEIGHTS.parent / "direct_pd.msgpack")  # its direct-PD teacher
+    plans = track_pedestrians(plans, weights=WEIGHTS.with_name("direct_pd.msgpack"))  # its direct-PD teacher
     plans = track_pedestrians(plans, weights="w.msgpack")  # a weight file or a training checkpoint
     plans = track_pedestrians(plans, params=policy)       # explicit parameters (tests, evaluation)
 
