@@ -284,6 +284,15 @@ def test_cli_single_bad_instruction_is_one_line(tmp_path, capsys):
     assert rc == 2 and "flibber the wug" in err and err.count("\n") == 1
 
 
+def test_cli_bad_pedestrian_weights_is_one_line(tmp_path, capsys):
+    bad = tmp_path / "policy.msgpack"
+    bad.write_bytes(b"not a weight file")
+    rc = cli.main(["generate", GOOD[0], "--out", str(tmp_path / "o"), "--no-video", "--pedestrian-weights", str(bad)])
+    err = capsys.readouterr().err
+    assert rc != 0 and str(bad) in err and err.count("\n") == 1
+    assert not (tmp_path / "o").exists()  # refused before planning or writing anything
+
+
 def test_demo_runs(tmp_path, capsys):
     rc = cli.main(["demo", "--out", str(tmp_path), "--duration", str(DURATION), "--no-video"])
     text = capsys.readouterr().out

@@ -34,6 +34,9 @@ def register(sub):
     p.add_argument("--no-video", action="store_true", help="skip the bird's-eye video (the slowest export)")
     p.add_argument("--no-viewer", action="store_true", help="skip index.html")
     p.add_argument("--video-fps", type=float, default=10.0, help="video frame rate (default 10)")
+    p.add_argument("--pedestrian-weights", type=Path, default=None,
+                   help="a pedestrian policy file or training checkpoint (default: the shipped hierarchical one; "
+                        "src/chatdyn/pedestrian/weights/direct_pd.msgpack is its direct-PD teacher)")
     p.set_defaults(func=run)
 
 
@@ -148,10 +151,15 @@ def run(args) -> int:
     instructions, batch = _inputs(args)
     if args.video_fps <= 0:
         raise ChatDynError(f"--video-fps must be positive, got {args.video_fps:g}")
+    pedestrian_params = None
+    if args.pedestrian_weights is not None:  # read before planning: a bad file fails in a second, not after it
+        from ..pedestrian.executor import load_policy as load_pedestrian_policy
+
+        pedestrian_params = load_pedestrian_policy(args.pedestrian_weights)
     console = Console(stderr=False)
     with _Bar(console) as bar:
         result = generate(instructions, args.map, seed=args.seed, llm=llm_from_args(args), device=args.device,
-                          duration=args.duration, progress=bar)
+                          duration=args.duration, pedestrian_params=pedestrian_params, progress=bar)
         if not batch and not result.results[0].ok:
             r = result.results[0]
             raise PlanError(f"'{r.instruction}': {r.error}")
