@@ -83,8 +83,7 @@ def test_shipped_policies_hierarchical_default_and_direct_pd_teacher():
     from chatdyn.pedestrian import executor
 
     default, teacher = executor.WEIGHTS, executor.WEIGHTS.parent / "direct_pd.msgpack"
-    if not (default.exists() and teacher.exists()):
-        pytest.skip("shipped weights not present")
+    assert default.exists() and teacher.exists(), "both shipped weight files are in the package"
     hier, direct = executor.load_policy(default), executor.load_policy(teacher)
     assert hier.low_key is not None and hier.low_key[0] == "pulse" and direct.low_key is None
     assert hier.obs_stats.mean.shape == direct.obs_stats.mean.shape

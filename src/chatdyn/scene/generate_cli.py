@@ -11,6 +11,7 @@ from pathlib import Path
 
 from ..errors import ChatDynError, PlanError
 from ..plan.cli import add_llm_options, llm_from_args
+from .track_cli import add_pedestrian_weights_option, pedestrian_params_from
 
 STAGES = (("plan", "planning"), ("vehicles", "vehicle rollout"), ("pedestrians", "pedestrian rollout"),
           ("export", "export"))
@@ -34,9 +35,7 @@ def register(sub):
     p.add_argument("--no-video", action="store_true", help="skip the bird's-eye video (the slowest export)")
     p.add_argument("--no-viewer", action="store_true", help="skip index.html")
     p.add_argument("--video-fps", type=float, default=10.0, help="video frame rate (default 10)")
-    p.add_argument("--pedestrian-weights", type=Path, default=None,
-                   help="a pedestrian policy file or training checkpoint (default: the shipped hierarchical one; "
-                        "src/chatdyn/pedestrian/weights/direct_pd.msgpack is its direct-PD teacher)")
+    add_pedestrian_weights_option(p)
     p.set_defaults(func=run)
 
 
@@ -151,11 +150,7 @@ def run(args) -> int:
     instructions, batch = _inputs(args)
     if args.video_fps <= 0:
         raise ChatDynError(f"--video-fps must be positive, got {args.video_fps:g}")
-    pedestrian_params = None
-    if args.pedestrian_weights is not None:  # read before planning: a bad file fails in a second, not after it
-        from ..pedestrian.executor import load_policy as load_pedestrian_policy
-
-        pedestrian_params = load_pedestrian_policy(args.pedestrian_weights)
+    pedestrian_params = pedestrian_params_from(args)
     console = Console(stderr=False)
     with _Bar(console) as bar:
         result = generate(instructions, args.map, seed=args.seed, llm=llm_from_args(args), device=args.device,

@@ -21,9 +21,24 @@ def register(sub) -> None:
     p.description = ("Execute a plan JSON: every vehicle with the TD3 policy (or a classical controller) on the "
                      "bicycle model, every pedestrian with the MJX humanoid policy when one is available; write "
                      "the plan with executed `frames` added.")
-    p.add_argument("--pedestrian-weights", type=Path, default=None,
-                   help="a pedestrian policy file or training checkpoint (default: the shipped one, if any)")
+    add_pedestrian_weights_option(p)
     p.set_defaults(func=run)
+
+
+def add_pedestrian_weights_option(p: argparse.ArgumentParser) -> None:
+    """--pedestrian-weights, shared by `track` and `generate`."""
+    p.add_argument("--pedestrian-weights", type=Path, default=None,
+                   help="a pedestrian policy file or training checkpoint (default: the shipped hierarchical one; "
+                        "src/chatdyn/pedestrian/weights/direct_pd.msgpack is its direct-PD teacher)")
+
+
+def pedestrian_params_from(args: argparse.Namespace):
+    """The policy --pedestrian-weights names, read now (a bad file fails before any planning), or None."""
+    if args.pedestrian_weights is None:
+        return None
+    from ..pedestrian.executor import load_policy
+
+    return load_policy(args.pedestrian_weights)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -36,11 +51,7 @@ def run(args: argparse.Namespace) -> int:
     vehicle_params = args.controller
     if args.controller == "td3":
         vehicle_params = load_vehicle_policy(args.weights) if args.weights is not None else None
-    pedestrian_params = None
-    if args.pedestrian_weights is not None:
-        from ..pedestrian.executor import load_policy as load_pedestrian_policy
-
-        pedestrian_params = load_pedestrian_policy(args.pedestrian_weights)
+    pedestrian_params = pedestrian_params_from(args)
     report: dict = {}
     (tracked,) = execute_plans([plan], vehicle_params=vehicle_params, pedestrian_params=pedestrian_params,
                                report=report)
